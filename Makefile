@@ -1,0 +1,44 @@
+# alcpp-data: the two set-up commands are `make dataset` and `make test`.
+SHELL := /bin/bash
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+CLI := $(VENV)/bin/alcpp-data
+JOBS ?= 2
+SUBJECTS ?= 8
+
+.PHONY: install dataset test test-fast bench train-smoke clean help
+
+help:
+	@echo "make install      create .venv and install alcpp-data with its dev extras"
+	@echo "make dataset      synthesise the phantom cohort into data/phantom and build data/dataset"
+	@echo "make test         run the test suite"
+	@echo "make bench        side-by-side benchmarks against MONAI / nibabel (writes bench/results.json)"
+	@echo "make train-smoke  train a tiny SPU-Net on the phantom dataset, evaluate and predict"
+
+install: $(VENV)/.installed
+
+$(VENV)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade "pip>=23.1"
+	$(PY) -m pip install --quiet -e '.[dev]'
+	touch $@
+
+dataset: install
+	$(CLI) synth data/phantom --subjects $(SUBJECTS) --seed 0
+	$(CLI) build data/phantom data/dataset --jobs $(JOBS)
+
+test: install
+	$(PY) -m pytest -q -n $(JOBS) --dist loadfile
+
+test-fast: install
+	$(PY) -m pytest -q -x -n $(JOBS) --dist loadfile -m "not slow"
+
+bench: install
+	$(PY) bench/run.py
+
+train-smoke: install
+	$(PY) -m alcpp_data.cli train-smoke
+
+clean:
+	rm -rf data runs bench/_work .pytest_cache

@@ -1,0 +1,782 @@
+"""Scans -> samples -> shards: the dataset build, resumable, parallel, partitionable.
+
+:func:`build_dataset` finds the scans under SRC, processes each one
+(:func:`process_scan`: read CT and mask, check landmarks against the SOP,
+crop every vertebra with :func:`alcpp_data.sample.make_sample`, map A-G into
+its grid), writes one shard per scan plus a small record under ``.build/``,
+and finally writes ``index.parquet`` and ``manifest.json`` (:func:`finalize`).
+
+Guarantees:
+
+* every file is written under a temporary name and renamed when complete; a
+  record is written only after its shard, the manifest only after everything
+  it lists: a build killed at any moment and rerun ends with the same bytes
+  as an uninterrupted build;
+* ``--jobs N`` gives byte-identical output to ``--jobs 1`` (each scan is
+  processed independently and the index is sorted);
+* a rerun with the same configuration reuses every scan whose record and
+  inputs are unchanged;
+* one bad scan never stops the others: it is skipped with a one-line reason
+  that names the file, and listed in the manifest.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import hashlib
+import json
+import os
+import platform
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable, Iterable, Sequence
+
+import numpy as np
+
+from . import __version__
+from .geometry import grids_match
+from .heatmaps import NORMALIZATIONS, gaussian_heatmaps
+from .io.markups import MarkupsError, read_points, write_json_atomic
+from .io.nifti import ImageReadError, read_image
+from .io.verse import CentroidError, Discovery, ScanRecord, find_scans, read_centroids
+from .landmarks import LETTERS, landmark_table
+from .sample import SAMPLE_AXCODES, SAMPLE_SHAPE, WINDOW_HU, label_slices, make_sample, map_points, points_inside
+from .shards import (
+    FORMAT_VERSION,
+    quantize,
+    read_manifest,
+    sha256_file,
+    write_index,
+    write_manifest,
+    write_npy_atomic,
+)
+from .vertebrae import LABEL_MAPS, VERSE_NAMES, name_of, relabel, sort_key
+
+__all__ = [
+    "BuildConfig",
+    "BuildError",
+    "BuildReport",
+    "assign_split",
+    "part_of",
+    "process_scan",
+    "build_dataset",
+    "finalize",
+    "merge_parts",
+    "load_mask",
+]
+
+STATE_DIR = ".build"
+_NON_VERTEBRA = {26: "sacrum", 27: "coccyx"}
+
+
+class BuildError(Exception):
+    """The build cannot start or finish (bad arguments, locked or mismatched OUT): exit status 2."""
+
+
+@dataclass(frozen=True)
+class BuildConfig:
+    """Everything that determines a dataset's bytes; hashed into ``config_hash``.
+
+    ``sigma`` is in output voxels; ``heatmap_norm`` "density" is eq. 3, "peak"
+    scales the Gaussian to peak 1. ``heatmaps`` "render" stores coordinates only
+    (the reader renders targets), "dense" also writes float32 heatmap shards.
+    """
+
+    shape: tuple[int, int, int] = SAMPLE_SHAPE
+    axcodes: str = SAMPLE_AXCODES
+    window_hu: tuple[float, float] = WINDOW_HU
+    margin_mm: float = 4.0
+    sigma: float = 2.0
+    heatmap_norm: str = "density"
+    heatmaps: str = "render"
+    split: tuple[float, float, float] = (0.6, 0.2, 0.2)
+    seed: int = 0
+    allow_unlabelled: bool = False
+    keep_partial: bool = False
+    label_map: str = "verse"
+    sop_warnings_fail: bool = False
+
+    def __post_init__(self):
+        if self.heatmap_norm not in NORMALIZATIONS:
+            raise BuildError(f"--heatmap-norm must be one of {', '.join(NORMALIZATIONS)}, got {self.heatmap_norm!r}")
+        if self.heatmaps not in ("render", "dense"):
+            raise BuildError(f"--heatmaps must be 'render' or 'dense', got {self.heatmaps!r}")
+        if self.label_map not in LABEL_MAPS:
+            raise BuildError(f"--label-map must be one of {', '.join(LABEL_MAPS)}, got {self.label_map!r}")
+        if len(self.split) != 3 or any(f < 0 for f in self.split) or abs(sum(self.split) - 1.0) > 1e-6:
+            raise BuildError(f"--split needs three non-negative fractions summing to 1, got {self.split}")
+        if not self.sigma > 0:
+            raise BuildError(f"--sigma must be positive, got {self.sigma}")
+        if not self.margin_mm >= 0:
+            raise BuildError(f"--margin-mm must be >= 0, got {self.margin_mm}")
+        if self.axcodes != SAMPLE_AXCODES:
+            raise BuildError(f"samples are always {SAMPLE_AXCODES}; got axcodes {self.axcodes!r}")
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["shape"] = list(self.shape)
+        d["window_hu"] = [float(v) for v in self.window_hu]
+        d["split"] = [float(v) for v in self.split]
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "BuildConfig":
+        d = dict(d)
+        d["shape"] = tuple(d["shape"])
+        d["window_hu"] = tuple(d["window_hu"])
+        d["split"] = tuple(d["split"])
+        return cls(**d)
+
+    def digest(self) -> str:
+        """Config hash: the config, the SOP rules it was checked against, the format and code version."""
+        payload = {"config": self.to_dict(), "sop": _sop_digest(), "format": FORMAT_VERSION, "version": __version__}
+        return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _sop_digest() -> str | None:
+    try:
+        from . import sop  # noqa: F401 - optional until the label checker lands
+    except ImportError:
+        return None
+    folder = _sop_dir()
+    if not folder.is_dir():
+        return None
+    h = hashlib.sha256()
+    for p in sorted(folder.glob("*.toml")):
+        h.update(p.name.encode())
+        h.update(p.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def _sop_dir() -> Path:
+    env = os.environ.get("ALCPP_SOP_DIR")
+    return Path(env) if env else Path(__file__).resolve().parent.parent / "sop"
+
+
+def assign_split(subject: str, seed: int, fractions: Sequence[float]) -> str:
+    """Split of a subject from a hash of (seed, subject): stable when subjects are added."""
+    u = int(hashlib.sha256(f"{seed}:{subject}".encode()).hexdigest()[:15], 16) / float(16**15)
+    edges = np.cumsum(fractions)
+    for name, edge in zip(("train", "val", "test"), edges):
+        if u < edge:
+            return name
+    return "test"
+
+
+def part_of(subject: str, count: int) -> int:
+    """1-based part (of ``count``) a subject's scans belong to, from a hash of the subject."""
+    return int(hashlib.sha256(f"part:{subject}".encode()).hexdigest()[:15], 16) % count + 1
+
+
+# ----------------------------------------------------------------------------- one scan
+
+
+def load_mask(path: Path, label_map: str) -> tuple[np.ndarray, np.ndarray]:
+    """Read a vertebra mask as uint8 VerSe labels. Float masks are rounded; non-integer values refused."""
+    img = read_image(path)
+    m = img.array
+    if m.dtype.kind == "f":
+        if not np.all(np.isfinite(m)):
+            raise ImageReadError(f"{path}: mask holds non-finite values")
+        r = np.rint(m)
+        dev = np.abs(m - r)
+        if float(dev.max(initial=0)) > 1e-3:
+            at = np.unravel_index(int(np.argmax(dev)), m.shape)
+            raise ImageReadError(f"{path}: mask has non-integer values (e.g. {float(m[at]):g} at voxel {tuple(int(i) for i in at)}): not a label map")
+        m = r
+    if m.dtype.kind not in "iuf":
+        raise ImageReadError(f"{path}: mask dtype {m.dtype} is not numeric")
+    if float(m.min(initial=0)) < 0:
+        raise ImageReadError(f"{path}: mask has negative labels (min {m.min()})")
+    top = int(m.max(initial=0))
+    if top > 65535:
+        raise ImageReadError(f"{path}: mask label {top} is out of range")
+    m = m.astype(np.uint16 if top > 255 else np.uint8, copy=False)
+    return relabel(m, label_map), img.affine_ras
+
+
+def _fingerprint(paths: Iterable[Path | None]) -> dict:
+    out = {}
+    for p in paths:
+        if p is None:
+            continue
+        try:
+            st = p.stat()
+            out[str(p)] = [st.st_size, st.st_mtime_ns]
+        except OSError:
+            out[str(p)] = None
+    return out
+
+
+def _rel(path: Path | None, root: Path) -> str:
+    if path is None:
+        return ""
+    return os.path.relpath(path, root)
+
+
+def _skip(rec: ScanRecord, vertebra: str | None, file: Path | None, reason: str, findings=()) -> dict:
+    return {
+        "scan_id": rec.scan_id,
+        "subject": rec.subject,
+        "vertebra": vertebra,
+        "file": str(file) if file is not None else None,
+        "reason": reason,
+        "findings": list(findings),
+    }
+
+
+def _check_landmarks(pf, ct, mask, affine, subject, cfg) -> tuple[dict[str | None, list[dict]], list[dict]]:
+    """Run the SOP checks when the label checker is installed: ({vertebra: blocking findings}, all findings)."""
+    try:
+        from .sop import check_points
+    except ImportError:
+        return {}, []
+    findings = check_points(pf, ct=ct, mask=mask, affine_ras=affine, subject=subject)
+    blocking: dict[str | None, list[dict]] = {}
+    all_f = []
+    for f in findings:
+        d = f.to_dict()
+        all_f.append(d)
+        if d["severity"] == "error" or (cfg.sop_warnings_fail and d["severity"] == "warning"):
+            blocking.setdefault(d.get("vertebra"), []).append(d)
+    return blocking, all_f
+
+
+def process_scan(rec: ScanRecord, cfg: BuildConfig, src_root: Path, out_root: Path) -> dict:
+    """Build every vertebra of one scan; write its shard(s); return its record (never raises for bad input)."""
+    t0 = time.perf_counter()
+    record = {
+        "scan_id": rec.scan_id,
+        "subject": rec.subject,
+        "config_hash": cfg.digest(),
+        "inputs": _fingerprint([rec.ct, rec.mask, rec.landmarks, rec.centroids]),
+        "rows": [],
+        "skipped": [],
+        "notes": [],
+        "findings": [],
+        "files": {},
+    }
+    skipped, notes = record["skipped"], record["notes"]
+    if rec.mask is None:
+        skipped.append(_skip(rec, None, rec.ct, "no vertebra mask found beside this CT (expected ..._seg-vert_msk.nii.gz)"))
+        return record
+    try:
+        ct_img = read_image(rec.ct)
+    except ImageReadError as exc:
+        skipped.append(_skip(rec, None, rec.ct, str(exc).split(": ", 1)[-1]))
+        return record
+    try:
+        mask, mask_aff = load_mask(rec.mask, cfg.label_map)
+    except ImageReadError as exc:
+        skipped.append(_skip(rec, None, rec.mask, str(exc).split(": ", 1)[-1]))
+        return record
+    mismatch = grids_match(ct_img.affine_ras, ct_img.shape, mask_aff, mask.shape)
+    if mismatch:
+        skipped.append(_skip(rec, None, rec.mask, f"CT and mask grids differ ({mismatch}); CT is {rec.ct}"))
+        return record
+    affine = ct_img.affine_ras
+    ct = ct_img.array
+    slices = label_slices(mask)
+    foreign = sorted(l for l in slices if l not in VERSE_NAMES)
+    if foreign:
+        notes.append(f"{rec.mask}: labels {', '.join(map(str, foreign))} are not VerSe vertebra labels (1-28); ignored")
+    present = {name_of(l): l for l in slices if l in VERSE_NAMES}
+
+    # Landmarks and their checks.
+    table: dict[str, np.ndarray] = {}
+    blocking: dict[str | None, list[dict]] = {}
+    if rec.landmarks is not None:
+        try:
+            pf = read_points(rec.landmarks)
+        except MarkupsError as exc:
+            pf = None
+            reason = f"landmark file unusable ({exc.rule}): {exc.reason}"
+            blocking[None] = [{"rule": exc.rule, "severity": "error", "message": exc.reason, "file": str(rec.landmarks)}]
+            notes.append(f"{rec.landmarks}: {reason}")
+        if pf is not None:
+            table = landmark_table(pf, subject=rec.subject if pf.format == "csv" else None)
+            blocking, record["findings"] = _check_landmarks(pf, ct_img, mask, affine, rec.subject, cfg)
+            for name in table:
+                if name not in present:
+                    skipped.append(_skip(rec, name, rec.landmarks, f"the landmark file names {name}, which the mask does not hold"))
+    scan_blockers = blocking.get(None, [])
+
+    centroids: dict[int, np.ndarray] = {}
+    if rec.centroids is not None:
+        cnotes: list[str] = []
+        try:
+            centroids = read_centroids(rec.centroids, affine, ct.shape, notes=cnotes)
+        except CentroidError as exc:
+            notes.append(str(exc))
+        notes.extend(cnotes)
+        for label, c in centroids.items():
+            if label in slices:
+                ijk = np.rint(np.linalg.solve(affine, np.append(c, 1.0))[:3]).astype(int)
+                inside = np.all(ijk >= 0) and np.all(ijk < ct.shape) and mask[tuple(ijk)] == label
+                if not inside:
+                    notes.append(
+                        f"{rec.centroids}: centroid of {name_of(label) if label in VERSE_NAMES else label} lies outside its "
+                        "mask label (is the direction header right?)"
+                    )
+
+    samples, rows, heat = [], [], []
+    for name, label in sorted(present.items(), key=lambda kv: sort_key(kv[1])):
+        if label in _NON_VERTEBRA:
+            skipped.append(_skip(rec, name, rec.mask, f"{_NON_VERTEBRA[label]}: landmarks A-G are not defined for it"))
+            continue
+        box_slices = slices[label]
+        partial = any(s.start == 0 or s.stop == n for s, n in zip(box_slices, mask.shape))
+        if partial and not cfg.keep_partial:
+            skipped.append(_skip(rec, name, rec.mask, "vertebra touches the scan border (partial); use --keep-partial to keep it"))
+            continue
+        points = table.get(name)
+        has = points is not None and bool(np.all(np.isfinite(points)))
+        blockers = scan_blockers + blocking.get(name, [])
+        if blockers:
+            rules = ", ".join(sorted({b["rule"] for b in blockers}))
+            skipped.append(_skip(rec, name, rec.landmarks, f"label check failed ({rules})", blockers))
+            continue
+        if not has:
+            if points is not None:
+                missing = [LETTERS[i] for i in range(7) if not np.all(np.isfinite(points[i]))]
+                reason = f"landmarks {', '.join(missing)} missing"
+                if not cfg.allow_unlabelled:
+                    skipped.append(_skip(rec, name, rec.landmarks, reason))
+                    continue
+            elif not cfg.allow_unlabelled:
+                why = "no landmark file" if rec.landmarks is None else "no landmarks for this vertebra"
+                skipped.append(_skip(rec, name, rec.landmarks or rec.ct, f"{why}; use --allow-unlabelled to keep it"))
+                continue
+        sample = make_sample(
+            ct, affine, mask, label, margin_mm=cfg.margin_mm, shape=cfg.shape, window_hu=cfg.window_hu, slices=box_slices
+        )
+        if not np.all(np.isfinite(sample.image)):
+            skipped.append(_skip(rec, name, rec.ct, "the CT holds NaN or infinite values inside this vertebra's box"))
+            continue
+        if has:
+            ijk = map_points(points, sample.affine_ras)
+            inside = points_inside(ijk, cfg.shape)
+            if not np.all(inside):
+                out_letters = ", ".join(LETTERS[i] for i in np.flatnonzero(~inside))
+                skipped.append(
+                    _skip(rec, name, rec.landmarks, f"landmark {out_letters} lies outside the vertebra's crop box (grow --margin-mm?)")
+                )
+                continue
+            ras = np.asarray(points, dtype=np.float64)
+        else:
+            ijk = np.full((7, 3), np.nan)
+            ras = np.full((7, 3), np.nan)
+        samples.append(quantize(sample.image))
+        if cfg.heatmaps == "dense":
+            heat.append(gaussian_heatmaps(ijk, cfg.shape, cfg.sigma, cfg.heatmap_norm))
+        c = centroids.get(label)
+        rows.append(
+            {
+                "sample_id": f"{rec.scan_id}_{name}",
+                "subject": rec.subject,
+                "scan_id": rec.scan_id,
+                "vertebra": name,
+                "vertebra_label": int(label),
+                "has_landmarks": bool(has),
+                "landmarks_ijk": [float(v) for v in np.asarray(ijk).reshape(-1)],
+                "landmarks_ras_mm": [float(v) for v in ras.reshape(-1)],
+                "affine_ras": [float(v) for v in sample.affine_ras.reshape(-1)],
+                "spacing_mm": [float(v) for v in np.linalg.norm(sample.affine_ras[:3, :3], axis=0)],
+                "box_lo_ras_mm": [float(v) for v in sample.box.lo_ras_mm],
+                "box_hi_ras_mm": [float(v) for v in sample.box.hi_ras_mm],
+                "partial": bool(partial),
+                "centroid_ras_mm": [float(v) for v in (c if c is not None else np.full(3, np.nan))],
+                "source_ct": _rel(rec.ct, src_root),
+                "source_mask": _rel(rec.mask, src_root),
+                "source_landmarks": _rel(rec.landmarks, src_root),
+                "source_shape": [int(s) for s in ct.shape],
+                "source_affine_ras": [float(v) for v in affine.reshape(-1)],
+                "shard_row": len(rows),
+            }
+        )
+    if samples:
+        shard_rel = f"shards/{rec.scan_id}.npy"
+        digest, size = write_npy_atomic(out_root / shard_rel, np.stack(samples))
+        record["files"][shard_rel] = {"sha256": digest, "bytes": size}
+        heat_rel = ""
+        if heat:
+            heat_rel = f"shards/{rec.scan_id}.heatmaps.npy"
+            digest, size = write_npy_atomic(out_root / heat_rel, np.stack(heat))
+            record["files"][heat_rel] = {"sha256": digest, "bytes": size}
+        for r in rows:
+            r["shard"] = shard_rel
+            r["heatmap_shard"] = heat_rel
+    record["rows"] = rows
+    record["seconds"] = round(time.perf_counter() - t0, 3)
+    return record
+
+
+# ----------------------------------------------------------------------------- the build
+
+
+@dataclass
+class BuildReport:
+    out: Path
+    config_hash: str
+    scans: int = 0
+    reused: int = 0
+    samples: int = 0
+    per_split: dict = field(default_factory=dict)
+    skipped: list = field(default_factory=list)
+    problems: list = field(default_factory=list)
+    notes: list = field(default_factory=list)
+    seconds: float = 0.0
+
+    @property
+    def exit_status(self) -> int:
+        if self.samples == 0:
+            return 1
+        return 3 if (self.skipped or self.problems) else 0
+
+
+def _record_path(out: Path, scan_id: str) -> Path:
+    return out / STATE_DIR / f"{scan_id}.json"
+
+
+def _reusable(out: Path, rec: ScanRecord, cfg_hash: str) -> dict | None:
+    path = _record_path(out, rec.scan_id)
+    if not path.is_file():
+        return None
+    try:
+        record = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    if record.get("config_hash") != cfg_hash:
+        return None
+    if record.get("inputs") != _fingerprint([rec.ct, rec.mask, rec.landmarks, rec.centroids]):
+        return None
+    for rel, meta in record.get("files", {}).items():
+        p = out / rel
+        if not p.is_file() or p.stat().st_size != meta.get("bytes"):
+            return None
+    return record
+
+
+def _worker(args) -> dict:
+    rec, cfg, src_root, out_root = args
+    record = process_scan(rec, cfg, src_root, out_root)
+    write_json_atomic(_record_path(out_root, rec.scan_id), record, indent=None, allow_nan=True)
+    return record
+
+
+@contextlib.contextmanager
+def _locked(out: Path):
+    (out / STATE_DIR).mkdir(parents=True, exist_ok=True)
+    fh = open(out / STATE_DIR / "lock", "w")
+    try:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            raise BuildError(f"{out}: another build is writing this folder (lock held on {out / STATE_DIR / 'lock'})") from None
+        yield
+    finally:
+        fh.close()
+
+
+def _clean_temporaries(out: Path) -> None:
+    for folder in (out, out / "shards", out / STATE_DIR):
+        if folder.is_dir():
+            for p in folder.iterdir():
+                if p.name.startswith(".") and ".tmp-" in p.name:
+                    p.unlink(missing_ok=True)
+
+
+def _discovery_id(disc: Discovery) -> str:
+    return hashlib.sha256("\n".join(r.scan_id for r in disc.scans).encode()).hexdigest()[:16]
+
+
+def build_dataset(
+    src: str | os.PathLike,
+    out: str | os.PathLike,
+    cfg: BuildConfig = BuildConfig(),
+    *,
+    jobs: int = 1,
+    part: tuple[int, int] | None = None,
+    overwrite: bool = False,
+    progress: bool = True,
+    log: Callable[[str], None] | None = None,
+) -> BuildReport:
+    """Build (or resume) a dataset from a VerSe tree or scan table.
+
+    Parameters
+    ----------
+    src : VerSe tree (searched recursively), flat folder, or scan-table CSV
+    out : dataset folder (created)
+    cfg : the build configuration
+    jobs : worker processes
+    part : ``(i, n)`` builds only the scans of subjects in part i of n (1-based), for cluster arrays
+    overwrite : replace a dataset in ``out`` that was built with another configuration
+    progress : show a progress bar on stderr
+    log : callable receiving one-line messages as skips happen (default: stderr)
+    """
+    t0 = time.perf_counter()
+    src_p = Path(src)
+    if not src_p.exists():
+        raise BuildError(f"{src}: no such file or directory")
+    src_root = src_p.resolve() if src_p.is_dir() else src_p.resolve().parent
+    out = Path(out).resolve()
+    if jobs < 1:
+        raise BuildError(f"--jobs must be >= 1, got {jobs}")
+    if part is not None and not (part[1] >= 1 and 1 <= part[0] <= part[1]):
+        raise BuildError(f"--part must be I/N with 1 <= I <= N, got {part[0]}/{part[1]}")
+    cfg_hash = cfg.digest()
+    out.mkdir(parents=True, exist_ok=True)
+    log = log or (lambda m: print(m, file=sys.stderr))
+    if (out / "manifest.json").is_file():
+        try:
+            old = read_manifest(out)
+        except ValueError:
+            old = {}
+        if old.get("config_hash") != cfg_hash and not overwrite:
+            raise BuildError(
+                f"{out} holds a dataset built with config hash {old.get('config_hash')}; this build's is {cfg_hash}. "
+                "Use another OUT or --overwrite"
+            )
+    with _locked(out):
+        _clean_temporaries(out)
+        disc = find_scans(src_p)
+        disc_id = _discovery_id(disc)
+        scans = disc.scans
+        problems = [(str(p), r) for p, r in disc.problems]
+        if part is not None:
+            scans = [r for r in scans if part_of(r.subject, part[1]) == part[0]]
+            problems = [(p, r) for p, r in problems if _problem_part(p, part[1]) == part[0]]
+        for p, r in problems:
+            log(f"{p}: {r}")
+        records: dict[str, dict] = {}
+        todo = []
+        for rec in scans:
+            old = _reusable(out, rec, cfg_hash)
+            if old is not None:
+                records[rec.scan_id] = old
+            else:
+                todo.append(rec)
+        report = BuildReport(out=out, config_hash=cfg_hash, scans=len(scans), reused=len(records))
+        bar = _progress(len(scans), progress, initial=len(records))
+        args = [(rec, cfg, src_root, out) for rec in todo]
+
+        def done(record: dict) -> None:
+            records[record["scan_id"]] = record
+            for s in record["skipped"]:
+                log(f"{s['file'] or s['scan_id']}: {s['vertebra'] + ': ' if s['vertebra'] else ''}{s['reason']}")
+            bar.update(1)
+            bar.set_postfix(samples=sum(len(r["rows"]) for r in records.values()), refresh=False)
+
+        try:
+            if jobs == 1 or len(todo) <= 1:
+                for a in args:
+                    done(_worker(a))
+            else:
+                import multiprocessing as mp
+
+                with ProcessPoolExecutor(max_workers=min(jobs, len(todo)), mp_context=mp.get_context("fork")) as pool:
+                    futures = [pool.submit(_worker, a) for a in args]
+                    for fut in as_completed(futures):
+                        done(fut.result())
+        finally:
+            bar.close()
+        manifest = finalize(
+            out,
+            [records[r.scan_id] for r in scans],
+            cfg,
+            source_root=src_root,
+            discovery_id=disc_id,
+            problems=problems,
+            part=part,
+        )
+    report.samples = manifest["counts"]["samples"]
+    report.per_split = manifest["counts"]["samples_per_split"]
+    report.skipped = manifest["skipped"]
+    report.problems = manifest["problems"]
+    report.notes = manifest["notes"]
+    report.seconds = time.perf_counter() - t0
+    return report
+
+
+def _problem_part(path: str, count: int) -> int:
+    from .io.verse import subject_of
+
+    name = Path(path).name
+    return part_of(subject_of(name.split("_landmarks")[0]), count)
+
+
+def _progress(total: int, enabled: bool, initial: int = 0):
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=initial, desc="build", unit="scan", disable=not enabled, file=sys.stderr)
+
+
+def _versions() -> dict:
+    import nibabel
+    import pyarrow
+    import scipy
+
+    return {
+        "alcpp_data": __version__,
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "scipy": scipy.__version__,
+        "nibabel": nibabel.__version__,
+        "pyarrow": pyarrow.__version__,
+    }
+
+
+def finalize(
+    out: Path,
+    records: list[dict],
+    cfg: BuildConfig,
+    *,
+    source_root: Path | str,
+    discovery_id: str,
+    problems: list[tuple[str, str]],
+    part: tuple[int, int] | None,
+) -> dict:
+    """Write ``index.parquet`` and, last, ``manifest.json`` from per-scan records; delete orphan shards.
+
+    Used by the build and by :func:`merge_parts`, so a merged dataset has the
+    same bytes as a single-machine build.
+    """
+    out = Path(out)
+    records = sorted(records, key=lambda r: r["scan_id"])
+    rows, skipped, notes, files, findings = [], [], [], {}, []
+    for r in records:
+        for row in r["rows"]:
+            row = dict(row)
+            row["split"] = assign_split(row["subject"], cfg.seed, cfg.split)
+            rows.append(row)
+        skipped.extend(r["skipped"])
+        notes.extend(r["notes"])
+        findings.extend(r.get("findings", []))
+        files.update(r["files"])
+    rows.sort(key=lambda row: (row["scan_id"], sort_key(row["vertebra_label"])))
+    keep = set(files)
+    shard_dir = out / "shards"
+    if shard_dir.is_dir():
+        for p in shard_dir.iterdir():
+            if f"shards/{p.name}" not in keep:
+                p.unlink()
+    index_digest, index_bytes = write_index(out / "index.parquet", rows)
+    files = dict(sorted(files.items()))
+    files["index.parquet"] = {"sha256": index_digest, "bytes": index_bytes}
+    per_split = {s: sum(1 for r in rows if r["split"] == s) for s in ("train", "val", "test")}
+    subj_split = {s: len({r["subject"] for r in rows if r["split"] == s}) for s in ("train", "val", "test")}
+    manifest = {
+        "format": "alcpp-data",
+        "format_version": FORMAT_VERSION,
+        "config_hash": cfg.digest(),
+        "config": cfg.to_dict(),
+        "versions": _versions(),
+        "source": {"root": str(source_root), "scans_found_id": discovery_id},
+        "part": None if part is None else {"index": part[0], "count": part[1]},
+        "counts": {
+            "scans": len(records),
+            "scans_with_samples": sum(1 for r in records if r["rows"]),
+            "samples": len(rows),
+            "labelled_samples": sum(1 for r in rows if r["has_landmarks"]),
+            "samples_per_split": per_split,
+            "subjects_per_split": subj_split,
+            "skipped": len(skipped),
+        },
+        "scans": [r["scan_id"] for r in records],
+        "files": files,
+        "skipped": skipped,
+        "problems": [{"file": p, "reason": r} for p, r in sorted(problems)],
+        "notes": notes,
+        "findings": findings,
+    }
+    write_manifest(out, manifest)
+    return manifest
+
+
+def merge_parts(out: str | os.PathLike, parts: Sequence[str | os.PathLike], *, progress: bool = True) -> dict:
+    """Join part datasets (``build --part I/N``) into one, identical to a single-machine build.
+
+    Refuses parts with different configs or sources, a missing or duplicated
+    part, and parts that are not finished. Shards are hard-linked when the
+    file system allows, else copied; checksums are verified on the way.
+    """
+    import shutil
+
+    out = Path(out).resolve()
+    manifests = []
+    for p in parts:
+        p = Path(p)
+        try:
+            m = read_manifest(p)
+        except (FileNotFoundError, ValueError) as exc:
+            raise BuildError(f"{p}: not a finished part dataset ({exc})") from None
+        if not m.get("part"):
+            raise BuildError(f"{p}: was not built with --part I/N")
+        manifests.append((p, m))
+    first = manifests[0][1]
+    count = first["part"]["count"]
+    seen: dict[int, Path] = {}
+    for p, m in manifests:
+        for key in ("config_hash",):
+            if m[key] != first[key]:
+                raise BuildError(f"{p}: {key} {m[key]} differs from {manifests[0][0]}'s {first[key]}")
+        if m["source"]["scans_found_id"] != first["source"]["scans_found_id"]:
+            raise BuildError(f"{p}: built from a different set of scans than {manifests[0][0]}")
+        if m["part"]["count"] != count:
+            raise BuildError(f"{p}: is part {m['part']['index']}/{m['part']['count']}, others are of {count}")
+        i = m["part"]["index"]
+        if i in seen:
+            raise BuildError(f"part {i}/{count} given twice: {seen[i]} and {p}")
+        seen[i] = p
+    missing = sorted(set(range(1, count + 1)) - set(seen))
+    if missing:
+        raise BuildError(f"parts {', '.join(f'{i}/{count}' for i in missing)} are missing")
+    cfg = BuildConfig.from_dict(first["config"])
+    out.mkdir(parents=True, exist_ok=True)
+    if (out / "manifest.json").exists():
+        raise BuildError(f"{out}: already holds a dataset; merge into a new folder")
+    records = []
+    problems = []
+    with _locked(out):
+        (out / "shards").mkdir(exist_ok=True)
+        bar = _progress(len(manifests), progress)
+        for p, m in sorted(manifests, key=lambda pm: pm[1]["part"]["index"]):
+            part_records = []
+            for scan_id in m["scans"]:
+                rp = _record_path(p, scan_id)
+                try:
+                    rec = json.loads(rp.read_text(encoding="utf-8"))
+                except (OSError, ValueError):
+                    raise BuildError(f"{rp}: build record missing or unreadable; rebuild this part") from None
+                if rec.get("config_hash") != m["config_hash"]:
+                    raise BuildError(f"{rp}: record is from another configuration; rebuild this part")
+                part_records.append(rec)
+            for rel, meta in m["files"].items():
+                if rel == "index.parquet":
+                    continue
+                src_f, dst_f = p / rel, out / rel
+                if sha256_file(src_f) != meta["sha256"]:
+                    raise BuildError(f"{src_f}: checksum differs from its part manifest (damaged part)")
+                tmp = dst_f.with_name(f".{dst_f.name}.tmp-{os.getpid()}")
+                try:
+                    os.link(src_f, tmp)
+                except OSError:
+                    shutil.copyfile(src_f, tmp)
+                os.replace(tmp, dst_f)
+            records.extend(part_records)
+            problems.extend((d["file"], d["reason"]) for d in m["problems"])
+            bar.update(1)
+        bar.close()
+        return finalize(
+            out,
+            records,
+            cfg,
+            source_root=first["source"]["root"],
+            discovery_id=first["source"]["scans_found_id"],
+            problems=problems,
+            part=None,
+        )

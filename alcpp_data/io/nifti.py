@@ -1,0 +1,166 @@
+"""NIfTI reading and writing: nibabel's header logic, a faster inflater, atomic writes.
+
+nibabel parses the header and decides the data offset, dtype, byte order,
+array order and scaling; only the voxel bytes are read here, by inflating the
+whole gzip stream at once with ISA-L (python-isal) when it is installed.
+That is about twice as fast as the zlib stream nibabel reads through
+(REFERENCE.md section 6: 0.37 s vs 0.68 s for an 85 MB scan); no library
+offers "nibabel header + fast inflate", hence this small module. Values are
+identical to ``nibabel.load(path).get_fdata()`` (the array keeps its stored
+integer dtype when there is no scaling, which represents the same numbers).
+"""
+
+from __future__ import annotations
+
+import gzip
+import os
+import zlib
+from dataclasses import dataclass
+from pathlib import Path
+
+import nibabel as nib
+import numpy as np
+
+try:  # optional accelerator; pure gzip fallback keeps the reader working without it
+    from isal import igzip as _igzip
+except ImportError:  # pragma: no cover - exercised only where isal is missing
+    _igzip = None
+
+__all__ = ["Image", "ImageReadError", "read_image", "read_header", "write_image", "atomic_path"]
+
+
+class ImageReadError(Exception):
+    """An image file cannot be read; the message names the file and the reason."""
+
+
+@dataclass(frozen=True)
+class Image:
+    """A 3D image: voxel array in array axis order plus its index -> RAS mm affine.
+
+    Attributes
+    ----------
+    array : (I, J, K) ndarray, stored dtype (or float64 when the header scales values)
+    affine_ras : (4, 4) float64, array index -> RAS mm (nibabel's ``img.affine``: sform if set, else qform)
+    path : source file or None
+    """
+
+    array: np.ndarray
+    affine_ras: np.ndarray
+    path: Path | None = None
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return tuple(self.array.shape[:3])  # type: ignore[return-value]
+
+
+def _inflate(raw: bytes) -> bytes:
+    if _igzip is not None:
+        return _igzip.decompress(raw)
+    return gzip.decompress(raw)
+
+
+def read_header(path: str | os.PathLike) -> nib.Nifti1Image:
+    """Open a NIfTI file lazily (header only) or raise :class:`ImageReadError`."""
+    path = Path(path)
+    if not path.exists():
+        raise ImageReadError(f"{path}: file not found")
+    try:
+        img = nib.load(str(path))
+    except Exception as exc:  # nibabel raises many types for bad headers
+        raise ImageReadError(f"{path}: not a readable NIfTI file ({type(exc).__name__}: {exc})") from None
+    if not isinstance(img, (nib.Nifti1Image, nib.Nifti2Image)):
+        raise ImageReadError(f"{path}: not a NIfTI image (got {type(img).__name__})")
+    return img
+
+
+def read_image(path: str | os.PathLike, *, fast: bool = True) -> Image:
+    """Read a 3D NIfTI image (``.nii`` or ``.nii.gz``).
+
+    Parameters
+    ----------
+    path : file path
+    fast : use the whole-stream inflater (default); False reads through nibabel
+
+    Returns
+    -------
+    Image with ``array`` in array axis order (as nibabel gives it) and ``affine_ras``.
+
+    Raises
+    ------
+    ImageReadError
+        Missing file, bad header, truncated or corrupt data, more than 3 non-trivial dimensions.
+    """
+    path = Path(path)
+    img = read_header(path)
+    shape = tuple(int(s) for s in img.shape)
+    if len(shape) < 3:
+        raise ImageReadError(f"{path}: image has {len(shape)} dimensions, expected 3")
+    if len(shape) > 3 and any(s != 1 for s in shape[3:]):
+        raise ImageReadError(f"{path}: image has shape {shape}; only 3D volumes are supported")
+    affine = np.asarray(img.affine, dtype=np.float64)
+    if not np.all(np.isfinite(affine)) or abs(np.linalg.det(affine[:3, :3])) < 1e-12:
+        raise ImageReadError(f"{path}: header affine is singular or not finite")
+    proxy = img.dataobj
+    try:
+        if fast and str(path).endswith(".gz") and hasattr(proxy, "offset"):
+            array = _read_fast(path, proxy)
+        else:
+            array = np.asanyarray(proxy)
+    except ImageReadError:
+        raise
+    except (EOFError, OSError, zlib.error, ValueError) as exc:
+        raise ImageReadError(f"{path}: voxel data unreadable ({type(exc).__name__}: {exc})") from None
+    array = array.reshape(shape[:3])
+    return Image(array=array, affine_ras=affine, path=path)
+
+
+def _read_fast(path: Path, proxy) -> np.ndarray:
+    raw = path.read_bytes()
+    data = _inflate(raw)
+    dtype = np.dtype(proxy.dtype)
+    count = int(np.prod(proxy.shape))
+    need = proxy.offset + count * dtype.itemsize
+    if len(data) < need:
+        raise ImageReadError(
+            f"{path}: truncated: header promises {count * dtype.itemsize} bytes of voxel data "
+            f"after offset {proxy.offset}, file holds {max(0, len(data) - proxy.offset)}"
+        )
+    arr = np.frombuffer(data, dtype=dtype, count=count, offset=proxy.offset).reshape(proxy.shape, order=proxy.order)
+    if not dtype.isnative:
+        arr = arr.astype(dtype.newbyteorder("="))
+    slope, inter = float(proxy.slope), float(proxy.inter)
+    if slope != 1.0 or inter != 0.0:
+        # nibabel's rule: scaled data come back as floating point.
+        arr = arr.astype(np.float64) * slope + inter
+    elif not arr.flags.writeable:
+        arr = arr.copy(order="K")
+    return arr
+
+
+def atomic_path(path: str | os.PathLike) -> Path:
+    """A temporary sibling name for ``path``: write there, then ``os.replace`` onto ``path``."""
+    path = Path(path)
+    suffix = "".join(path.suffixes) or ".tmp"
+    return path.with_name(f".{path.name}.tmp-{os.getpid()}{suffix}")
+
+
+def write_image(path: str | os.PathLike, array: np.ndarray, affine_ras: np.ndarray, *, dtype=None) -> Path:
+    """Write a NIfTI image atomically (temporary name, then rename).
+
+    ``affine_ras`` goes into both sform and qform (code 1, scanner). Returns the path.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    data = np.asarray(array if dtype is None else np.asarray(array).astype(dtype))
+    img = nib.Nifti1Image(data, np.asarray(affine_ras, dtype=np.float64))
+    img.header.set_xyzt_units("mm", "sec")
+    img.set_sform(img.affine, code=1)
+    img.set_qform(img.affine, code=1)
+    tmp = atomic_path(path)
+    try:
+        nib.save(img, str(tmp))
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return path

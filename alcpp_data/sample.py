@@ -1,0 +1,280 @@
+"""One vertebra -> one training sample: box, one trilinear resampling, window, landmark indices.
+
+This is the only place a vertebra becomes an array; ``build`` and ``predict``
+both call :func:`make_sample`, so a model sees at inference exactly the
+crops it was trained on.
+
+The steps, each a small function:
+
+1. :func:`vertebra_box` -- the vertebra's mask extent in RAS mm (whole voxels,
+   not just their centres) grown by ``margin_mm``; ``partial`` when the mask
+   touches the image border.
+2. :func:`sample_affine` -- a world-aligned grid of ``shape`` voxels (axes
+   ``"SPL"``) tiling that box exactly; spacing differs per axis and sample.
+3. :func:`resample` -- one trilinear interpolation of the original CT at the
+   output voxel centres, air (-1024 HU) outside the scan. A separable path is
+   used when the source grid is axis-aligned with the output (most CT: 9 ms
+   vs 97 ms for ``scipy.ndimage.map_coordinates`` at 72x128x128); oblique
+   sources go through ``map_coordinates``. Both give the same trilinear values.
+4. :func:`window` -- clip to [-200, 600] HU and scale to [0, 1] (eq. 2).
+5. :func:`map_points` -- RAS mm -> continuous output indices.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from itertools import product
+from typing import Sequence
+
+import numpy as np
+from scipy import ndimage
+
+from .geometry import grid_affine, index_map, index_to_world, signed_permutation, voxel_extent_ras, world_to_index
+
+__all__ = [
+    "SAMPLE_SHAPE",
+    "SAMPLE_AXCODES",
+    "WINDOW_HU",
+    "AIR_HU",
+    "VertebraBox",
+    "Sample",
+    "label_slices",
+    "vertebra_box",
+    "sample_affine",
+    "resample",
+    "window",
+    "map_points",
+    "points_inside",
+    "make_sample",
+]
+
+SAMPLE_SHAPE: tuple[int, int, int] = (72, 128, 128)
+SAMPLE_AXCODES = "SPL"
+WINDOW_HU: tuple[float, float] = (-200.0, 600.0)
+AIR_HU = -1024.0
+
+
+@dataclass(frozen=True)
+class VertebraBox:
+    """A vertebra's world box. ``lo_ras_mm``/``hi_ras_mm`` (3,) include the margin."""
+
+    label: int
+    lo_ras_mm: np.ndarray
+    hi_ras_mm: np.ndarray
+    voxels: int  # mask voxels of this label
+    partial: bool  # the mask touches the image border
+    slices: tuple[slice, slice, slice]  # the label's bounding slices in the source array
+
+
+@dataclass(frozen=True)
+class Sample:
+    """A built sample: ``image`` (72, 128, 128) float32 in [0, 1]; ``affine_ras`` output index -> RAS mm."""
+
+    image: np.ndarray
+    affine_ras: np.ndarray
+    box: VertebraBox
+
+
+def label_slices(mask: np.ndarray) -> dict[int, tuple[slice, slice, slice]]:
+    """Bounding slices of every non-zero label, from one ``scipy.ndimage.find_objects`` pass.
+
+    ``mask`` must be a non-negative integer array. One pass over the volume
+    serves all labels (7x faster than ``np.nonzero`` per label on a full CT).
+    """
+    if mask.dtype.kind not in "iu":
+        raise TypeError(f"mask must be an integer array, got dtype {mask.dtype}")
+    objs = ndimage.find_objects(mask)
+    return {i + 1: s for i, s in enumerate(objs) if s is not None}
+
+
+def vertebra_box(
+    mask: np.ndarray,
+    affine_ras: np.ndarray,
+    label: int,
+    margin_mm: float,
+    slices: tuple[slice, slice, slice] | None = None,
+) -> VertebraBox:
+    """World box of one label: its voxels' full extent in RAS mm plus ``margin_mm`` on every side.
+
+    Parameters
+    ----------
+    mask : (I, J, K) integer label array
+    affine_ras : (4, 4) mask index -> RAS mm
+    label : the vertebra's label value
+    margin_mm : added on each side of each world axis (>= 0)
+    slices : the label's bounding slices if already known (from :func:`label_slices`)
+
+    Raises
+    ------
+    ValueError if the label has no voxels.
+    """
+    if slices is None:
+        slices = label_slices(mask).get(int(label))
+        if slices is None:
+            raise ValueError(f"label {label} has no voxels")
+    block = mask[slices] == label
+    idx = np.argwhere(block)
+    if len(idx) == 0:
+        raise ValueError(f"label {label} has no voxels")
+    offset = np.array([s.start for s in slices])
+    # Only the voxels on the outside of the label matter for the box: take each voxel
+    # row's extreme members along the axes, which bounds every affine image of the set.
+    world = index_to_world(_hull_candidates(idx) + offset, affine_ras)
+    half = voxel_extent_ras(affine_ras)
+    lo = world.min(axis=0) - half - margin_mm
+    hi = world.max(axis=0) + half + margin_mm
+    partial = any(s.start == 0 or s.stop == n for s, n in zip(slices, mask.shape))
+    return VertebraBox(int(label), lo, hi, int(len(idx)), bool(partial), tuple(slices))
+
+
+def _hull_candidates(idx: np.ndarray) -> np.ndarray:
+    """Subset of integer points (N, 3) containing every vertex of their convex hull.
+
+    For each line of voxels along axis 0 keep only its two end voxels: a
+    point strictly between two others on a line is never a hull vertex, and
+    an affine map's extremes over the set are attained at hull vertices.
+    """
+    if len(idx) < 64:
+        return idx.astype(np.float64)
+    order = np.lexsort((idx[:, 0], idx[:, 2], idx[:, 1]))
+    s = idx[order]
+    key = s[:, 1:]
+    new = np.ones(len(s), dtype=bool)
+    new[1:] = np.any(key[1:] != key[:-1], axis=1)
+    last = np.ones(len(s), dtype=bool)
+    last[:-1] = new[1:]
+    return s[new | last].astype(np.float64)
+
+
+def sample_affine(box: VertebraBox, shape: Sequence[int] = SAMPLE_SHAPE, codes: str = SAMPLE_AXCODES) -> np.ndarray:
+    """Output index -> RAS mm for the grid tiling ``box`` (see :func:`alcpp_data.geometry.grid_affine`)."""
+    return grid_affine(box.lo_ras_mm, box.hi_ras_mm, shape, codes)
+
+
+def _source_block(src: np.ndarray, lo: np.ndarray, hi: np.ndarray, cval: float) -> np.ndarray:
+    """``src[lo:hi]`` as float32, filled with ``cval`` where the range leaves the array."""
+    shape = hi - lo
+    out = np.full(tuple(shape), cval, dtype=np.float32)
+    a = np.maximum(lo, 0)
+    b = np.minimum(hi, src.shape)
+    if np.all(b > a):
+        out[tuple(slice(x - l, y - l) for x, y, l in zip(a, b, lo))] = src[tuple(slice(x, y) for x, y in zip(a, b))]
+    return out
+
+
+def resample(
+    src: np.ndarray,
+    affine_src_ras: np.ndarray,
+    affine_out_ras: np.ndarray,
+    shape_out: Sequence[int],
+    cval: float = AIR_HU,
+    *,
+    method: str = "auto",
+) -> np.ndarray:
+    """Trilinear interpolation of ``src`` at the voxel centres of an output grid.
+
+    Parameters
+    ----------
+    src : (I, J, K) source array (any real dtype)
+    affine_src_ras, affine_out_ras : (4, 4) index -> RAS mm of source and output
+    shape_out : output shape
+    cval : value of the space outside the source (air, -1024 HU)
+    method : ``"auto"`` (separable when the grids are axis-aligned), ``"separable"``
+        or ``"general"``
+
+    Returns
+    -------
+    (shape_out) float32 array. Between the outermost source voxel centre and
+    the space beyond, values blend linearly towards ``cval``.
+    """
+    shape_out = tuple(int(s) for s in shape_out)
+    m = index_map(affine_src_ras, affine_out_ras)
+    lin, off = m[:3, :3], m[:3, 3]
+    corners = np.array(list(product(*[(0.0, s - 1.0) for s in shape_out])))
+    src_corners = corners @ lin.T + off
+    # One voxel of padding each side keeps every interpolation stencil inside the block.
+    lo = np.floor(src_corners.min(axis=0)).astype(np.int64) - 1
+    hi = np.floor(src_corners.max(axis=0)).astype(np.int64) + 3
+    block = _source_block(src, lo, hi, cval)
+    off_block = off - lo
+    perm_diag = signed_permutation(lin) if method in ("auto", "separable") else None
+    if method == "separable" and perm_diag is None:
+        raise ValueError("source and output grids are not axis-aligned; use method='general'")
+    if perm_diag is not None:
+        return _resample_separable(block, perm_diag, off_block, shape_out)
+    grid = np.indices(shape_out, dtype=np.float64).reshape(3, -1)
+    coords = lin @ grid + off_block[:, None]
+    out = ndimage.map_coordinates(block, coords, order=1, mode="nearest", prefilter=False, output=np.float32)
+    return out.reshape(shape_out)
+
+
+def _resample_separable(block: np.ndarray, perm_diag, off_block: np.ndarray, shape_out: tuple[int, int, int]) -> np.ndarray:
+    perm, diag = perm_diag
+    x = np.transpose(block, perm)  # axis k of x now runs along source axis perm[k]
+    for k in range(3):
+        c = diag[k] * np.arange(shape_out[k], dtype=np.float64) + off_block[perm[k]]
+        f = np.clip(np.floor(c).astype(np.int64), 0, x.shape[k] - 2)
+        w = (c - f).astype(np.float32)
+        shp = [1, 1, 1]
+        shp[k] = -1
+        w = w.reshape(shp)
+        a = np.take(x, f, axis=k)
+        b = np.take(x, f + 1, axis=k)
+        x = a + (b - a) * w
+    return np.ascontiguousarray(x, dtype=np.float32)
+
+
+def window(hu: np.ndarray, lo: float = WINDOW_HU[0], hi: float = WINDOW_HU[1]) -> np.ndarray:
+    """Eq. 2: clip HU to [lo, hi] and scale linearly to [0, 1]; float32."""
+    if not hi > lo:
+        raise ValueError(f"window needs hi > lo, got [{lo}, {hi}]")
+    out = (np.asarray(hu, dtype=np.float32) - np.float32(lo)) * np.float32(1.0 / (hi - lo))
+    return np.clip(out, 0.0, 1.0, out=out)
+
+
+def map_points(points_ras_mm: np.ndarray, affine_ras: np.ndarray) -> np.ndarray:
+    """RAS mm (..., 3) -> continuous output indices (..., 3) of a sample grid."""
+    return world_to_index(points_ras_mm, affine_ras)
+
+
+def points_inside(points_ijk: np.ndarray, shape: Sequence[int]) -> np.ndarray:
+    """Boolean (...,) : each point lies within the grid's cells, ``-0.5 <= ijk <= n - 0.5``."""
+    p = np.asarray(points_ijk, dtype=np.float64)
+    n = np.asarray(shape, dtype=np.float64)
+    return np.all((p >= -0.5) & (p <= n - 0.5), axis=-1)
+
+
+def make_sample(
+    ct: np.ndarray,
+    affine_ras: np.ndarray,
+    mask: np.ndarray,
+    label: int,
+    *,
+    margin_mm: float,
+    shape: Sequence[int] = SAMPLE_SHAPE,
+    window_hu: tuple[float, float] = WINDOW_HU,
+    slices: tuple[slice, slice, slice] | None = None,
+) -> Sample:
+    """Crop, resample and window one vertebra.
+
+    Parameters
+    ----------
+    ct : (I, J, K) HU array; ``mask`` must share its grid (same shape and affine)
+    affine_ras : (4, 4) index -> RAS mm of both
+    mask : (I, J, K) integer label array (VerSe numbering)
+    label : vertebra label
+    margin_mm : box margin
+    shape : output shape (default 72 x 128 x 128, axes S, P, L)
+    window_hu : the intensity window (default [-200, 600])
+    slices : the label's bounding slices, if known
+
+    Returns
+    -------
+    Sample with ``image`` float32 in [0, 1] and its ``affine_ras``.
+    """
+    if ct.shape != mask.shape:
+        raise ValueError(f"CT shape {ct.shape} differs from mask shape {mask.shape}")
+    box = vertebra_box(mask, affine_ras, label, margin_mm, slices)
+    aff = sample_affine(box, shape)
+    hu = resample(ct, affine_ras, aff, shape)
+    return Sample(image=window(hu, *window_hu), affine_ras=aff, box=box)

@@ -1,0 +1,104 @@
+"""The NIfTI reader: values identical to nibabel's get_fdata, clear errors for damaged files."""
+
+from __future__ import annotations
+
+import gzip
+
+import nibabel as nib
+import numpy as np
+import pytest
+
+from alcpp_data.io.nifti import ImageReadError, read_image, write_image
+
+
+def _save(tmp_path, name, data, affine=np.eye(4), slope=None, inter=None, dtype=None):
+    img = nib.Nifti1Image(data, affine, dtype=dtype)
+    if slope is not None:
+        img.header.set_slope_inter(slope, inter)
+    path = tmp_path / name
+    nib.save(img, str(path))
+    return path
+
+
+@pytest.mark.parametrize("dtype", [np.int16, np.uint8, np.int32, np.float32, np.float64])
+@pytest.mark.parametrize("ext", [".nii.gz", ".nii"])
+def test_values_identical_to_get_fdata(tmp_path, dtype, ext):
+    rng = np.random.default_rng(0)
+    data = (rng.normal(0, 500, size=(17, 9, 11))).astype(dtype)
+    path = _save(tmp_path, f"x{ext}", data, np.diag([0.7, 0.8, 2.0, 1.0]))
+    img = read_image(path)
+    ref = nib.load(str(path))
+    assert np.array_equal(img.array.astype(np.float64), ref.get_fdata())
+    assert np.array_equal(img.affine_ras, ref.affine)
+
+
+def test_scaled_data_are_applied_like_nibabel(tmp_path):
+    data = np.arange(60, dtype=np.int16).reshape(3, 4, 5)
+    path = _save(tmp_path, "s.nii.gz", data, slope=0.5, inter=-1024.0)
+    img = read_image(path)
+    assert np.array_equal(img.array, nib.load(str(path)).get_fdata())
+
+
+def test_big_endian_files(tmp_path):
+    data = np.arange(24, dtype=">i2").reshape(2, 3, 4)
+    img = nib.Nifti1Image(data, np.eye(4))
+    hdr = img.header.as_byteswapped(">")
+    path = tmp_path / "be.nii.gz"
+    nib.save(nib.Nifti1Image(data, np.eye(4), header=hdr), str(path))
+    out = read_image(path)
+    assert out.array.dtype.isnative and np.array_equal(out.array, data.astype(np.int16))
+
+
+def test_real_fixtures_bit_identical(shared_data):
+    for rel in ["real/tptbox/sub-ct_label-22_ct.nii.gz", "real/totalsegmentator/example_ct.nii.gz",
+                "real/verse/sub-verse004_seg-vert_msk.nii.gz"]:
+        p = shared_data / rel
+        assert np.array_equal(read_image(p).array, nib.load(str(p)).get_fdata()), rel
+
+
+def test_sform_only_mask_uses_sform(shared_data):
+    p = shared_data / "real/verse/sub-verse004_seg-vert_msk.nii.gz"
+    img = read_image(p)
+    hdr = nib.load(str(p)).header
+    assert hdr["qform_code"] == 0 and hdr["sform_code"] > 0
+    assert np.allclose(img.affine_ras, hdr.get_sform())
+
+
+def test_truncated_gzip_names_the_file(tmp_path):
+    path = _save(tmp_path, "t.nii.gz", np.ones((30, 30, 30), np.int16))
+    raw = path.read_bytes()
+    bad = tmp_path / "cut.nii.gz"
+    bad.write_bytes(raw[: len(raw) // 2])
+    with pytest.raises(ImageReadError, match="cut.nii.gz"):
+        read_image(bad)
+
+
+def test_header_promising_more_data_than_present(tmp_path):
+    path = _save(tmp_path, "h.nii.gz", np.ones((10, 10, 10), np.int16))
+    with gzip.open(path, "rb") as fh:
+        raw = fh.read()
+    hdr = nib.Nifti1Header.from_fileobj(__import__("io").BytesIO(raw[:348]))
+    hdr.set_data_shape((10, 10, 20))
+    bad = tmp_path / "dims.nii.gz"
+    with gzip.open(bad, "wb") as fh:
+        fh.write(hdr.binaryblock + raw[348:])
+    with pytest.raises(ImageReadError, match="dims.nii.gz.*(truncated|unreadable)"):
+        read_image(bad)
+
+
+def test_not_a_nifti_and_missing_file(tmp_path):
+    junk = tmp_path / "junk.nii.gz"
+    junk.write_bytes(b"hello world")
+    with pytest.raises(ImageReadError, match="junk.nii.gz"):
+        read_image(junk)
+    with pytest.raises(ImageReadError, match="not found"):
+        read_image(tmp_path / "none.nii.gz")
+
+
+def test_write_is_atomic_and_round_trips(tmp_path):
+    aff = np.array([[0, 0, -1.5, 10], [-1.5, 0, 0, 5], [0, -1.5, 0, 3], [0, 0, 0, 1.0]])
+    data = np.arange(27, dtype=np.int16).reshape(3, 3, 3)
+    p = write_image(tmp_path / "sub" / "w.nii.gz", data, aff)
+    assert [q.name for q in p.parent.iterdir()] == ["w.nii.gz"]
+    back = read_image(p)
+    assert np.array_equal(back.array, data) and np.allclose(back.affine_ras, aff)
