@@ -283,7 +283,10 @@ def process_scan(rec: ScanRecord, cfg: BuildConfig, src_root: Path, out_root: Pa
     slices = label_slices(mask)
     foreign = sorted(l for l in slices if l not in VERSE_NAMES)
     if foreign:
-        notes.append(f"{rec.mask}: labels {', '.join(map(str, foreign))} are not VerSe vertebra labels (1-28); ignored")
+        hint = ""
+        if cfg.label_map == "verse" and any(29 <= l <= 50 for l in foreign):
+            hint = " (labels 26-50 look like TotalSegmentator numbering: use --label-map totalsegmentator)"
+        notes.append(f"{rec.mask}: labels {', '.join(map(str, foreign))} are not VerSe vertebra labels (1-28); ignored{hint}")
     present = {name_of(l): l for l in slices if l in VERSE_NAMES}
 
     # Landmarks and their checks.
@@ -400,13 +403,22 @@ def process_scan(rec: ScanRecord, cfg: BuildConfig, src_root: Path, out_root: Pa
         )
     if samples:
         shard_rel = f"shards/{rec.scan_id}.npy"
-        digest, size = write_npy_atomic(out_root / shard_rel, np.stack(samples))
-        record["files"][shard_rel] = {"sha256": digest, "bytes": size}
-        heat_rel = ""
-        if heat:
-            heat_rel = f"shards/{rec.scan_id}.heatmaps.npy"
-            digest, size = write_npy_atomic(out_root / heat_rel, np.stack(heat))
-            record["files"][heat_rel] = {"sha256": digest, "bytes": size}
+        heat_rel = f"shards/{rec.scan_id}.heatmaps.npy" if heat else ""
+        try:
+            digest, size = write_npy_atomic(out_root / shard_rel, np.stack(samples))
+            record["files"][shard_rel] = {"sha256": digest, "bytes": size}
+            if heat:
+                digest, size = write_npy_atomic(out_root / heat_rel, np.stack(heat))
+                record["files"][heat_rel] = {"sha256": digest, "bytes": size}
+        except OSError as exc:
+            # Nothing half-written stays behind (temporary names are removed); the scan is reported.
+            for rel in record["files"]:
+                (out_root / rel).unlink(missing_ok=True)
+            record["files"] = {}
+            where = exc.filename or (out_root / shard_rel)
+            skipped.append(_skip(rec, None, Path(str(where)), f"cannot write shard ({exc.strerror or exc}); {len(rows)} samples lost"))
+            record["retry"] = True  # not a property of the inputs: a rerun tries again
+            rows = []
         for r in rows:
             r["shard"] = shard_rel
             r["heatmap_shard"] = heat_rel
@@ -463,8 +475,22 @@ def _reusable(out: Path, rec: ScanRecord, cfg_hash: str) -> dict | None:
 
 def _worker(args) -> dict:
     rec, cfg, src_root, out_root = args
-    record = process_scan(rec, cfg, src_root, out_root)
-    write_json_atomic(_record_path(out_root, rec.scan_id), record, indent=None, allow_nan=True)
+    try:
+        record = process_scan(rec, cfg, src_root, out_root)
+    except Exception as exc:  # a bug or an unforeseen input must not take the other scans down
+        record = {
+            "scan_id": rec.scan_id, "subject": rec.subject, "config_hash": cfg.digest(), "inputs": {},
+            "rows": [], "notes": [], "findings": [], "files": {},
+            "skipped": [_skip(rec, None, rec.ct, f"unexpected error ({type(exc).__name__}: {exc}); please report it")],
+        }
+        return record  # not recorded: a rerun tries this scan again
+    if record.pop("retry", False):
+        return record
+    try:
+        write_json_atomic(_record_path(out_root, rec.scan_id), record, indent=None, allow_nan=True)
+    except OSError as exc:
+        record["notes"].append(f"{_record_path(out_root, rec.scan_id)}: cannot write build record ({exc.strerror or exc}); "
+                               "a rerun will build this scan again")
     return record
 
 
@@ -529,7 +555,14 @@ def build_dataset(
     if part is not None and not (part[1] >= 1 and 1 <= part[0] <= part[1]):
         raise BuildError(f"--part must be I/N with 1 <= I <= N, got {part[0]}/{part[1]}")
     cfg_hash = cfg.digest()
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / STATE_DIR).mkdir(exist_ok=True)
+        probe = out / STATE_DIR / f".probe.tmp-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise BuildError(f"{out}: cannot write to the output folder ({exc.strerror or exc})") from None
     log = log or (lambda m: print(m, file=sys.stderr))
     if (out / "manifest.json").is_file():
         try:
@@ -584,15 +617,21 @@ def build_dataset(
                         done(fut.result())
         finally:
             bar.close()
-        manifest = finalize(
-            out,
-            [records[r.scan_id] for r in scans],
-            cfg,
-            source_root=src_root,
-            discovery_id=disc_id,
-            problems=problems,
-            part=part,
-        )
+        try:
+            manifest = finalize(
+                out,
+                [records[r.scan_id] for r in scans],
+                cfg,
+                source_root=src_root,
+                discovery_id=disc_id,
+                problems=problems,
+                part=part,
+            )
+        except OSError as exc:
+            raise BuildError(
+                f"{exc.filename or out}: cannot write the dataset index/manifest ({exc.strerror or exc}); "
+                "finished scans are kept, rerun to complete"
+            ) from None
     report.samples = manifest["counts"]["samples"]
     report.per_split = manifest["counts"]["samples_per_split"]
     report.skipped = manifest["skipped"]

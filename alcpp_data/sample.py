@@ -113,37 +113,32 @@ def vertebra_box(
         if slices is None:
             raise ValueError(f"label {label} has no voxels")
     block = mask[slices] == label
-    idx = np.argwhere(block)
-    if len(idx) == 0:
+    voxels = int(np.count_nonzero(block))
+    if voxels == 0:
         raise ValueError(f"label {label} has no voxels")
     offset = np.array([s.start for s in slices])
-    # Only the voxels on the outside of the label matter for the box: take each voxel
-    # row's extreme members along the axes, which bounds every affine image of the set.
-    world = index_to_world(_hull_candidates(idx) + offset, affine_ras)
+    world = index_to_world(_hull_candidates(block) + offset, affine_ras)
     half = voxel_extent_ras(affine_ras)
     lo = world.min(axis=0) - half - margin_mm
     hi = world.max(axis=0) + half + margin_mm
     partial = any(s.start == 0 or s.stop == n for s, n in zip(slices, mask.shape))
-    return VertebraBox(int(label), lo, hi, int(len(idx)), bool(partial), tuple(slices))
+    return VertebraBox(int(label), lo, hi, voxels, bool(partial), tuple(slices))
 
 
-def _hull_candidates(idx: np.ndarray) -> np.ndarray:
-    """Subset of integer points (N, 3) containing every vertex of their convex hull.
+def _hull_candidates(block: np.ndarray) -> np.ndarray:
+    """Voxel indices (N, 3) of a boolean block that include every vertex of its convex hull.
 
-    For each line of voxels along axis 0 keep only its two end voxels: a
-    point strictly between two others on a line is never a hull vertex, and
-    an affine map's extremes over the set are attained at hull vertices.
+    For each line of voxels along axis 0 only the first and last member can be
+    a hull vertex (a point between two others on a line never is), and an
+    affine map's extremes over the set are attained at hull vertices; so the
+    world box needs these ~2 * J * K points, not all voxels.
     """
-    if len(idx) < 64:
-        return idx.astype(np.float64)
-    order = np.lexsort((idx[:, 0], idx[:, 2], idx[:, 1]))
-    s = idx[order]
-    key = s[:, 1:]
-    new = np.ones(len(s), dtype=bool)
-    new[1:] = np.any(key[1:] != key[:-1], axis=1)
-    last = np.ones(len(s), dtype=bool)
-    last[:-1] = new[1:]
-    return s[new | last].astype(np.float64)
+    has = block.any(axis=0)
+    first = np.argmax(block, axis=0)
+    last = block.shape[0] - 1 - np.argmax(block[::-1], axis=0)
+    j, k = np.nonzero(has)
+    i = np.concatenate([first[j, k], last[j, k]])
+    return np.stack([i, np.concatenate([j, j]), np.concatenate([k, k])], axis=1).astype(np.float64)
 
 
 def sample_affine(box: VertebraBox, shape: Sequence[int] = SAMPLE_SHAPE, codes: str = SAMPLE_AXCODES) -> np.ndarray:
@@ -211,16 +206,20 @@ def resample(
 def _resample_separable(block: np.ndarray, perm_diag, off_block: np.ndarray, shape_out: tuple[int, int, int]) -> np.ndarray:
     perm, diag = perm_diag
     x = np.transpose(block, perm)  # axis k of x now runs along source axis perm[k]
-    for k in range(3):
+    # Interpolate the most-shrinking axis first: the intermediate arrays stay small.
+    order = sorted(range(3), key=lambda k: shape_out[k] / x.shape[k])
+    for k in order:
         c = diag[k] * np.arange(shape_out[k], dtype=np.float64) + off_block[perm[k]]
         f = np.clip(np.floor(c).astype(np.int64), 0, x.shape[k] - 2)
-        w = (c - f).astype(np.float32)
         shp = [1, 1, 1]
         shp[k] = -1
-        w = w.reshape(shp)
+        w = (c - f).astype(np.float32).reshape(shp)
         a = np.take(x, f, axis=k)
         b = np.take(x, f + 1, axis=k)
-        x = a + (b - a) * w
+        b -= a  # a + (b - a) * w, in place
+        b *= w
+        b += a
+        x = b
     return np.ascontiguousarray(x, dtype=np.float32)
 
 

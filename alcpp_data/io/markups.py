@@ -174,8 +174,8 @@ def _position(value, scale: float) -> tuple[np.ndarray, bool]:
                 return _nan3(), False
             try:
                 out.append(float(v) * scale)
-            except OverflowError:  # ints beyond float range
-                out.append(math.copysign(math.inf, v))
+            except OverflowError:  # ints beyond float range (math.copysign would overflow too)
+                out.append(math.inf if v > 0 else -math.inf)
         return np.asarray(out, dtype=np.float64), True
     return _nan3(), False
 
@@ -215,8 +215,7 @@ def _read_mrk_json(text: str, path: Path | None) -> PointFile:
                 ReadNote(
                     "coordinate-system",
                     "warning",
-                    f"markup {m_index} does not state its coordinateSystem; read as LPS, as Slicer does. "
-                    "Re-save from Slicer 5 or add \"coordinateSystem\": \"LPS\"",
+                    f"markup {m_index} does not state its coordinateSystem; read as LPS, as Slicer does",
                 )
             )
         elif cs not in ("LPS", "RAS"):
@@ -230,7 +229,7 @@ def _read_mrk_json(text: str, path: Path | None) -> PointFile:
         units = markup.get("coordinateUnits", "mm")
         if isinstance(units, list) and units:
             units = units[0]
-        if units not in _UNITS_TO_MM:
+        if not isinstance(units, str) or units not in _UNITS_TO_MM:
             raise MarkupsError(path, "coordinate-system", f"markup {m_index} has coordinateUnits {units!r}; expected \"mm\"")
         scale = _UNITS_TO_MM[units]
         name = markup.get("name", "")
@@ -359,6 +358,18 @@ def _read_fcsv(text: str, path: Path | None) -> PointFile:
     return out
 
 
+def _csv_rows(reader, path: Path | None, line_offset: int):
+    """(file line number, fields) per CSV record; a csv.Error becomes MarkupsError."""
+    while True:
+        try:
+            fields = next(reader)
+        except StopIteration:
+            return
+        except csv.Error as exc:
+            raise MarkupsError(path, "unreadable", f"line {line_offset + reader.line_num}: {exc}") from None
+        yield line_offset + reader.line_num, fields
+
+
 _CSV_CS = re.compile(r"^#\s*coordinate[_ ]?system\s*[=:]\s*(.*?)\s*$", re.IGNORECASE)
 
 
@@ -397,7 +408,7 @@ def _read_csv(text: str, path: Path | None) -> PointFile:
             "or a coordinate_system column",
         )
     systems = set()
-    for n, fields in enumerate(reader, start=body_start + 2):
+    for n, fields in _csv_rows(reader, path, body_start):
         if not fields or all(not f.strip() for f in fields):
             continue
         where = f"line {n}"

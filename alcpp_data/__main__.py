@@ -1,0 +1,7 @@
+"""``python -m alcpp_data`` runs the ``alcpp-data`` command."""
+
+import sys
+
+from .cli import main
+
+sys.exit(main())

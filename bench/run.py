@@ -1,0 +1,281 @@
+"""Side-by-side benchmarks: alcpp-data against the peer a user would otherwise use, in one run.
+
+Run with ``make bench`` (or ``python bench/run.py [--quick] [--only CASE ...]``).
+Prints a table and writes ``bench/results.json``: for each case both timings
+(median of repeats, with min and max), their ratio, the sizes involved, the
+output agreement, and the machine. See bench/README.md for what each case
+measures and where its floor is.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+REPO = HERE.parent
+sys.path.insert(0, str(REPO))
+
+WORK = HERE / "_work"
+
+
+def machine() -> dict:
+    cpu = "unknown"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    import torch
+
+    return {
+        "cores": os.cpu_count(),
+        "cpu": cpu,
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "torch": torch.__version__,
+        "torch_threads": torch.get_num_threads(),
+        "platform": platform.platform(),
+    }
+
+
+def timeit(fn, repeats: int, warmup: int = 1) -> dict:
+    for _ in range(warmup):
+        fn()
+    ts = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t)
+    return {"median_s": statistics.median(ts), "min_s": min(ts), "max_s": max(ts), "repeats": repeats}
+
+
+def row(case: str, ours: dict, peer: dict | None, peer_name: str, **extra) -> dict:
+    out = {"case": case, "ours": ours, "peer_name": peer_name, "peer": peer}
+    if peer is not None:
+        out["ratio_peer_over_ours"] = peer["median_s"] / ours["median_s"]
+    out.update(extra)
+    return out
+
+
+# ----------------------------------------------------------------------------- cases
+
+
+def case_heatmaps(quick: bool) -> list[dict]:
+    from monai.transforms import GenerateHeatmap
+
+    from alcpp_data.heatmaps import density_peak, gaussian_heatmaps
+
+    shape = (72, 128, 128)
+    rng = np.random.default_rng(0)
+    pts = rng.uniform([8, 15, 15], [64, 113, 113], size=(7, 3))  # sub-voxel positions
+    grid = np.indices(shape, dtype=np.float64)
+    out = []
+    for sigma in (2.0, 3.0):
+        ours_t = timeit(lambda: gaussian_heatmaps(pts, shape, sigma, "peak"), 5 if quick else 20)
+        gen = GenerateHeatmap(sigma=sigma, spatial_shape=shape)
+        peer_t = timeit(lambda: gen(pts), 1 if quick else 3)
+        ours = gaussian_heatmaps(pts, shape, sigma, "peak").astype(np.float64)
+        dens = gaussian_heatmaps(pts, shape, sigma, "density").astype(np.float64)
+        monai = np.asarray(gen(pts), dtype=np.float64)
+        err_peak, err_dens, monai_err, offsets = 0.0, 0.0, 0.0, []
+        for k, p in enumerate(pts):
+            d2 = sum((grid[a] - p[a]) ** 2 for a in range(3))
+            direct = np.exp(-d2 / (2 * sigma**2))
+            err_peak = max(err_peak, float(np.abs(ours[k] - direct).max()))
+            err_dens = max(err_dens, float(np.abs(dens[k] - direct * density_peak(sigma)).max() / density_peak(sigma)))
+            monai_err = max(monai_err, float(np.abs(monai[k] - direct).max()))
+            w = monai[k] / monai[k].sum()
+            mean = np.array([(grid[a] * w).sum() for a in range(3)])
+            offsets.append(float(np.linalg.norm(mean - p)))
+        out.append(
+            row(
+                f"heatmaps sigma={sigma:g} (7 x 72x128x128)",
+                ours_t,
+                peer_t,
+                "monai.GenerateHeatmap",
+                max_abs_err_vs_eq3_peak_norm=err_peak,
+                max_rel_err_vs_eq3_density=err_dens,
+                monai_max_abs_err_vs_eq3=monai_err,
+                monai_peak_offset_voxels_mean=float(np.mean(offsets)),
+                monai_peak_offset_voxels_max=float(np.max(offsets)),
+            )
+        )
+    return out
+
+
+def realistic_scan(path_ct: Path, path_mask: Path, shape=(512, 512, 300), seed: int = 0) -> None:
+    """A 512x512x300 int16 CT-sized scan with 17 vertebra-like labels, written once and reused."""
+    from scipy import ndimage
+
+    from alcpp_data.io.nifti import write_image
+
+    if path_ct.exists() and path_mask.exists():
+        return
+    rng = np.random.default_rng(seed)
+    aff = np.array([[-0.7, 0, 0, 180.0], [0, -0.7, 0, 180.0], [0, 0, 1.0, -150.0], [0, 0, 0, 1.0]])  # LPS-like
+    # Smooth body plus noise: realistic compressibility for gzip.
+    low = rng.normal(0, 1, size=(32, 32, 20)).astype(np.float32)
+    field = ndimage.zoom(low, np.array(shape) / low.shape, order=1)
+    ct = (40 + 120 * field + rng.normal(0, 20, size=shape)).astype(np.float32)
+    yy, xx = np.mgrid[: shape[0], : shape[1]]
+    outside = ((yy - 256) / 230.0) ** 2 + ((xx - 256) / 180.0) ** 2 > 1
+    ct[outside] = -1024
+    mask = np.zeros(shape, dtype=np.uint8)
+    for k in range(17):
+        z0 = 10 + k * 17
+        sl = (slice(220, 330), slice(280, 420), slice(z0, z0 + 15))
+        mask[sl] = 8 + k
+        ct[sl] = np.maximum(ct[sl], 300 + 100 * field[sl])
+    write_image(path_ct, np.rint(ct).astype(np.int16), aff)
+    write_image(path_mask, mask, aff)
+
+
+def case_loading(quick: bool) -> list[dict]:
+    import nibabel as nib
+
+    from alcpp_data.io.nifti import read_image
+
+    ct, mask = WORK / "scan_ct.nii.gz", WORK / "scan_msk.nii.gz"
+    realistic_scan(ct, mask)
+    reps = 3 if quick else 5
+    ours = timeit(lambda: read_image(ct).array, reps)
+    fdata = timeit(lambda: nib.load(str(ct)).get_fdata(), reps)
+    dataobj = timeit(lambda: np.asanyarray(nib.load(str(ct)).dataobj), reps)
+    a = read_image(ct).array
+    identical = bool(np.array_equal(a, nib.load(str(ct)).get_fdata()))
+    size = ct.stat().st_size
+    return [
+        row("load 512x512x300 int16 .nii.gz", ours, fdata, "nibabel get_fdata()", bytes=size, bit_identical_hu=identical),
+        row("load 512x512x300 int16 .nii.gz", ours, dataobj, "np.asanyarray(img.dataobj)", bytes=size, bit_identical_hu=identical),
+    ]
+
+
+def case_preprocess(quick: bool) -> list[dict]:
+    """Per vertebra: box -> 72x128x128 windowed sample, ours vs the MONAI chain a user would write."""
+    import torch
+    from monai.data import MetaTensor
+    from monai.transforms import Orientation, Resize, ScaleIntensityRange, SpatialCrop
+
+    from alcpp_data import geometry as g
+    from alcpp_data.io.nifti import read_image
+    from alcpp_data.sample import label_slices, make_sample, resample, window
+
+    ct_p, mask_p = WORK / "scan_ct.nii.gz", WORK / "scan_msk.nii.gz"
+    realistic_scan(ct_p, mask_p)
+    ct = read_image(ct_p)
+    mask = read_image(mask_p).array
+    slices = label_slices(mask)
+    labels = sorted(slices)
+    reps = 2 if quick else 3
+
+    def ours_all():
+        for lab in labels:
+            make_sample(ct.array, ct.affine_ras, mask, lab, margin_mm=0.0, slices=slices[lab])
+
+    img = MetaTensor(torch.from_numpy(ct.array.astype(np.float32))[None], affine=torch.from_numpy(ct.affine_ras))
+    orient = Orientation(axcodes="SPL", labels=(("L", "R"), ("P", "A"), ("I", "S")))
+    scale = ScaleIntensityRange(a_min=-200, a_max=600, b_min=0, b_max=1, clip=True)
+    resize = Resize((72, 128, 128), mode="trilinear")
+    m_img = MetaTensor(torch.from_numpy(mask)[None], affine=torch.from_numpy(ct.affine_ras))
+
+    def monai_all():
+        o = orient(img)
+        om = orient(m_img)[0].numpy()
+        for lab, s in label_slices(om).items():
+            crop = SpatialCrop(roi_start=[x.start for x in s], roi_end=[x.stop for x in s])(o)
+            resize(scale(crop))
+
+    ours_t = timeit(ours_all, reps)
+    peer_t = timeit(monai_all, reps)
+    # Same outputs? Compare one vertebra (order: resample, then window, as ours does).
+    lab = labels[8]
+    s = make_sample(ct.array, ct.affine_ras, mask, lab, margin_mm=0.0, slices=slices[lab])
+    o = orient(img)
+    os_ = label_slices(orient(m_img)[0].numpy())[lab]
+    crop = SpatialCrop(roi_start=[x.start for x in os_], roi_end=[x.stop for x in os_])(o)
+    m_same_order = scale(resize(crop))[0].numpy()
+    m_chain_order = resize(scale(crop))[0].numpy()
+    # Where Resize upsamples, torch replicates the crop's edge voxels beyond their centres while we
+    # interpolate towards the real neighbouring data: compare where both interpolate inside the crop.
+    keep = []
+    for k, n_out in enumerate((72, 128, 128)):
+        n_in = crop.shape[1 + k]
+        x = (np.arange(n_out) + 0.5) * n_in / n_out - 0.5
+        keep.append((x >= 0) & (x <= n_in - 1))
+    inner = np.ix_(*keep)
+    n = len(labels)
+    return [
+        row(
+            f"preprocess {n} vertebrae of a 512x512x300 scan (per scan)",
+            ours_t,
+            peer_t,
+            "MONAI Orientation+SpatialCrop+ScaleIntensityRange(clip)+Resize",
+            vertebrae=n,
+            ours_ms_per_vertebra=1e3 * ours_t["median_s"] / n,
+            peer_ms_per_vertebra=1e3 * peer_t["median_s"] / n,
+            max_abs_diff_same_order_interior=float(np.abs(s.image - m_same_order)[inner].max()),
+            max_abs_diff_monai_window_first_interior=float(np.abs(s.image - m_chain_order)[inner].max()),
+            max_abs_diff_at_upsampled_edges=float(np.abs(s.image - m_same_order).max()),
+        )
+    ]
+
+
+CASES = {"heatmaps": case_heatmaps, "loading": case_loading, "preprocess": case_preprocess}
+
+
+def fmt_s(t: dict | None) -> str:
+    if t is None:
+        return "-"
+    v = t["median_s"]
+    return f"{v * 1e3:9.2f} ms" if v < 1 else f"{v:9.3f} s "
+
+
+def print_table(rows: list[dict]) -> None:
+    print(f"{'case':58s} {'ours':>12s} {'peer':>12s} {'peer/ours':>10s}  peer")
+    for r in rows:
+        ratio = r.get("ratio_peer_over_ours")
+        rs = f"{ratio:9.1f}x" if ratio is not None else "         -"
+        print(f"{r['case'][:58]:58s} {fmt_s(r['ours']):>12s} {fmt_s(r['peer']):>12s} {rs}  {r['peer_name']}")
+        for k, v in r.items():
+            if k in ("case", "ours", "peer", "peer_name", "ratio_peer_over_ours"):
+                continue
+            print(f"{'':4s}{k}: {v:.4g}" if isinstance(v, float) else f"{'':4s}{k}: {v}")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--quick", action="store_true", help="fewer repeats")
+    ap.add_argument("--only", nargs="*", choices=sorted(CASES), help="run only these cases")
+    ap.add_argument("--out", default=str(HERE / "results.json"))
+    args = ap.parse_args(argv)
+    import torch
+
+    torch.set_num_threads(max(1, os.cpu_count() or 1))
+    WORK.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for name in args.only or list(CASES):
+        print(f"== {name}", file=sys.stderr, flush=True)
+        rows.extend(CASES[name](args.quick))
+    print_table(rows)
+    result = {"machine": machine(), "date": time.strftime("%Y-%m-%d %H:%M"), "rows": rows}
+    Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,225 @@
+"""The bad-input corpus: every damaged scan is reported with its file and reason; the rest still builds."""
+
+from __future__ import annotations
+
+import gzip
+import io
+import json
+import os
+from pathlib import Path
+
+import nibabel as nib
+import numpy as np
+import pytest
+
+from alcpp_data.build import BuildConfig, BuildError, build_dataset
+from alcpp_data.io.nifti import write_image
+from alcpp_data.shards import read_index, read_manifest, verify_dataset
+
+AFF = np.array([[-1.0, 0, 0, 20.0], [0, -1.0, 0, 20.0], [0, 0, 1.5, -30.0], [0, 0, 0, 1.0]])
+SHAPE = (40, 40, 40)
+
+
+def good_scan(seed=0):
+    """A small CT with two vertebra-like bone blocks (labels L1 = 20, L2 = 21), off the border."""
+    rng = np.random.default_rng(seed)
+    ct = rng.normal(40, 20, size=SHAPE)
+    mask = np.zeros(SHAPE, np.uint8)
+    mask[10:30, 8:20, 5:15] = 20
+    mask[10:30, 8:20, 20:30] = 21
+    ct[mask > 0] += 500
+    return np.rint(ct).astype(np.int16), mask
+
+
+def put(root: Path, subject: str, ct=None, mask=None, *, ct_aff=AFF, mask_aff=AFF, split="01_training", raw_ct=None,
+        centroids=None, landmarks=None):
+    raw = root / split / "rawdata" / subject
+    der = root / split / "derivatives" / subject
+    raw.mkdir(parents=True, exist_ok=True)
+    der.mkdir(parents=True, exist_ok=True)
+    if raw_ct is not None:
+        (raw / f"{subject}_ct.nii.gz").write_bytes(raw_ct)
+    elif ct is not None:
+        write_image(raw / f"{subject}_ct.nii.gz", ct, ct_aff)
+    if mask is not None:
+        write_image(der / f"{subject}_seg-vert_msk.nii.gz", mask, mask_aff)
+    if centroids is not None:
+        (der / f"{subject}_seg-subreg_ctd.json").write_text(json.dumps(centroids))
+    if landmarks is not None:
+        (der / f"{subject}_landmarks.mrk.json").write_text(landmarks)
+    return raw / f"{subject}_ct.nii.gz"
+
+
+@pytest.fixture(scope="module")
+def corpus(tmp_path_factory):
+    root = tmp_path_factory.mktemp("bad")
+    ct, mask = good_scan()
+    put(root, "sub-good01", ct, mask)
+    put(root, "sub-good02", *good_scan(1))
+    # Truncated gzip.
+    p = put(root, "sub-trunc", ct, mask)
+    p.write_bytes(p.read_bytes()[:2000])
+    # Header promising more voxels than the file holds.
+    img = nib.Nifti1Image(ct, AFF)
+    buf = io.BytesIO()
+    hdr = img.header.copy()
+    hdr.set_data_shape((40, 40, 80))
+    buf.write(hdr.binaryblock + b"\0" * 4 + ct.tobytes(order="F"))
+    put(root, "sub-dims", raw_ct=gzip.compress(buf.getvalue()), mask=mask)
+    # CT / mask grids differ: shape, spacing, position.
+    put(root, "sub-shape", ct, mask[:, :, :39])
+    put(root, "sub-spacing", ct, mask, mask_aff=AFF @ np.diag([1.0, 1.0, 1.2, 1.0]))
+    shifted = AFF.copy()
+    shifted[0, 3] += 5.0
+    put(root, "sub-offset", ct, mask, mask_aff=shifted)
+    # Float masks: one with non-integer values (refused), one with rounding noise (accepted).
+    fm = mask.astype(np.float64)
+    fm[15, 10, 7] = 20.5
+    put(root, "sub-floatbad", ct, fm)
+    put(root, "sub-floatok", ct, mask.astype(np.float64) + 1e-6)
+    # Labels outside the VerSe range next to a good one.
+    odd = mask.copy()
+    odd[odd == 21] = 99
+    put(root, "sub-labels", ct, odd)
+    # NaN inside one vertebra's box, metal-like huge values in the other.
+    fct = ct.astype(np.float32)
+    fct[20, 12, 10] = np.nan
+    fct[20, 12, 25] = 30000.0
+    put(root, "sub-nanhu", fct, mask)
+    # Centroid JSON with a NaN entry, and one with an invalid direction.
+    put(root, "sub-ctdnan", ct, mask, centroids=[{"direction": ["L", "P", "S"]}, {"label": 20, "X": np.nan, "Y": 1, "Z": 2}])
+    put(root, "sub-ctddir", ct, mask, centroids=[{"direction": ["Q", "P", "S"]}, {"label": 20, "X": 1, "Y": 1, "Z": 2}])
+    # A landmark file with no CT.
+    (root / "01_training/derivatives/sub-orphan").mkdir(parents=True)
+    (root / "01_training/derivatives/sub-orphan/sub-orphan_landmarks.mrk.json").write_text("{}")
+    # The same scan in two split folders.
+    put(root, "sub-good01", ct, mask, split="02_validation")
+    # An empty label: the scan has no vertebra voxels at all.
+    put(root, "sub-empty", ct, np.zeros(SHAPE, np.uint8))
+    # A CT without a mask.
+    put(root, "sub-nomask", ct, None)
+    out = root / "out"
+    report = build_dataset(root, out, BuildConfig(allow_unlabelled=True), progress=False, log=lambda m: None)
+    return root, out, report
+
+
+def reasons(out: Path) -> str:
+    m = read_manifest(out)
+    lines = [f"{s['file']}: {s['vertebra']}: {s['reason']}" for s in m["skipped"]]
+    lines += [f"{p['file']}: {p['reason']}" for p in m["problems"]]
+    lines += m["notes"]
+    return "\n".join(lines)
+
+
+def test_good_scans_build_and_status_says_some_skipped(corpus):
+    root, out, report = corpus
+    index = read_index(out)
+    for sub in ("sub-good01", "sub-good02", "sub-floatok", "sub-ctdnan", "sub-ctddir"):
+        assert set(index.loc[index["scan_id"] == sub, "vertebra"]) == {"L1", "L2"}, sub
+    assert report.exit_status == 3
+    assert verify_dataset(out) == []
+
+
+@pytest.mark.parametrize(
+    "subject,needle",
+    [
+        ("sub-trunc", "truncated|unreadable"),
+        ("sub-dims", "truncated|unreadable"),
+        ("sub-shape", "grids differ.*shapes"),
+        ("sub-spacing", "grids differ.*affines"),
+        ("sub-offset", "grids differ.*affines"),
+        ("sub-floatbad", "non-integer values.*20.5"),
+        ("sub-empty", ""),
+        ("sub-nomask", "no vertebra mask"),
+    ],
+)
+def test_each_damaged_scan_is_named_with_its_reason(corpus, subject, needle):
+    import re
+
+    root, out, _ = corpus
+    text = reasons(out)
+    lines = [l for l in text.splitlines() if subject in l]
+    index = read_index(out)
+    assert not (index["scan_id"] == subject).any()
+    if subject == "sub-empty":
+        return  # no vertebra at all: nothing to build, nothing to skip
+    assert lines, f"no message names {subject}:\n{text}"
+    assert any(re.search(needle, l) for l in lines), lines
+
+
+def test_partial_damage_keeps_the_rest_of_the_scan(corpus):
+    _, out, _ = corpus
+    index = read_index(out)
+    text = reasons(out)
+    # NaN HU inside L1's box: L1 skipped with a reason; L2 (holding the 30000 HU voxel) built and windowed.
+    assert set(index.loc[index["scan_id"] == "sub-nanhu", "vertebra"]) == {"L2"}
+    assert "sub-nanhu" in text and "NaN" in text
+    # Foreign labels are ignored with a note, the VerSe one is built.
+    assert set(index.loc[index["scan_id"] == "sub-labels", "vertebra"]) == {"L1"}
+    assert "labels 99 are not VerSe" in text
+
+
+def test_centroid_and_discovery_problems_are_reported(corpus):
+    _, out, _ = corpus
+    text = reasons(out)
+    assert "sub-ctdnan_seg-subreg_ctd.json: centroid of label 20 is not finite" in text
+    assert "sub-ctddir_seg-subreg_ctd.json: invalid direction" in text
+    assert "sub-orphan_landmarks.mrk.json: landmark file has no CT" in text
+    assert "scan id sub-good01 also found at" in text
+
+
+def test_no_partial_files_left(corpus):
+    _, out, _ = corpus
+    leftovers = [p for p in out.rglob("*") if ".tmp-" in p.name]
+    assert leftovers == []
+
+
+def test_full_disk_loses_only_that_scan(tmp_path, monkeypatch):
+    import alcpp_data.build as b
+
+    root = tmp_path / "src"
+    put(root, "sub-a", *good_scan(0))
+    put(root, "sub-b", *good_scan(1))
+    real = b.write_npy_atomic
+
+    def flaky(path, array):
+        if "sub-b" in str(path):
+            # Leave a temporary file behind the way a real ENOSPC mid-write would, then fail.
+            from alcpp_data.shards import _tmp
+
+            _tmp(Path(path)).write_bytes(b"partial")
+            raise OSError(28, "No space left on device", str(path))
+        return real(path, array)
+
+    monkeypatch.setattr(b, "write_npy_atomic", flaky)
+    out = tmp_path / "out"
+    report = build_dataset(root, out, BuildConfig(allow_unlabelled=True), progress=False, log=lambda m: None)
+    index = read_index(out)
+    assert set(index["scan_id"]) == {"sub-a"}
+    assert any("No space left on device" in s["reason"] and s["scan_id"] == "sub-b" for s in report.skipped)
+    monkeypatch.setattr(b, "write_npy_atomic", real)
+    # The rerun (disk freed) cleans the leftover and completes sub-b.
+    report = build_dataset(root, out, BuildConfig(allow_unlabelled=True), progress=False, log=lambda m: None)
+    assert set(read_index(out)["scan_id"]) == {"sub-a", "sub-b"} and report.reused == 1
+    assert not [p for p in out.rglob("*") if ".tmp-" in p.name]
+    assert verify_dataset(out) == []
+
+
+def test_unwritable_output_is_a_clear_usage_error(tmp_path, monkeypatch):
+    root = tmp_path / "src"
+    put(root, "sub-a", *good_scan(0))
+    target = tmp_path / "file-not-folder"
+    target.write_text("x")
+    with pytest.raises(BuildError, match="file-not-folder.*cannot write"):
+        build_dataset(root, target / "out", BuildConfig(allow_unlabelled=True), progress=False)
+
+
+def test_other_config_in_out_is_refused(tmp_path):
+    root = tmp_path / "src"
+    put(root, "sub-a", *good_scan(0))
+    out = tmp_path / "out"
+    build_dataset(root, out, BuildConfig(allow_unlabelled=True), progress=False, log=lambda m: None)
+    with pytest.raises(BuildError, match="config hash"):
+        build_dataset(root, out, BuildConfig(allow_unlabelled=True, sigma=3.0), progress=False)
+    build_dataset(root, out, BuildConfig(allow_unlabelled=True, sigma=3.0), progress=False, overwrite=True, log=lambda m: None)
+    assert read_manifest(out)["config"]["sigma"] == 3.0
