@@ -76,15 +76,47 @@ class Sample:
 
 
 def label_slices(mask: np.ndarray) -> dict[int, tuple[slice, slice, slice]]:
-    """Bounding slices of every non-zero label, from one ``scipy.ndimage.find_objects`` pass.
+    """Bounding slices of every non-zero label, in one pass over the volume.
 
-    ``mask`` must be a non-negative integer array. One pass over the volume
-    serves all labels (7x faster than ``np.nonzero`` per label on a full CT).
+    ``mask`` must be a non-negative integer array. Equivalent to
+    ``scipy.ndimage.find_objects`` (which it is tested against) but about 3x
+    faster on CT-sized masks, where the spine fills a small part of the
+    volume: rows of voxels (along the array's memory-contiguous axis) that
+    hold no label are skipped eight bytes at a time, and only the voxels of
+    the remaining rows are grouped by label.
     """
     if mask.dtype.kind not in "iu":
         raise TypeError(f"mask must be an integer array, got dtype {mask.dtype}")
-    objs = ndimage.find_objects(mask)
-    return {i + 1: s for i, s in enumerate(objs) if s is not None}
+    if mask.ndim != 3:
+        raise ValueError(f"mask must be 3D, got shape {mask.shape}")
+    if mask.size == 0:
+        return {}
+    transposed = mask.flags.f_contiguous and not mask.flags.c_contiguous  # NIfTI arrays are Fortran-ordered
+    c = mask.T if transposed else np.ascontiguousarray(mask)
+    a_n, b_n, c_n = c.shape
+    rows = c.reshape(a_n * b_n, c_n)
+    if (c_n * rows.dtype.itemsize) % 8 == 0:
+        row_has = rows.view(np.uint64).any(axis=1)
+    else:
+        row_has = rows.any(axis=1)
+    r = np.flatnonzero(row_has)
+    if len(r) == 0:
+        return {}
+    sub = rows[r]
+    ri, cc = np.nonzero(sub)
+    labels = sub[ri, cc]
+    aa, bb = np.divmod(r[ri], b_n)
+    order = np.argsort(labels, kind="stable")
+    labels = labels[order]
+    coords = (aa[order], bb[order], cc[order])
+    starts = np.flatnonzero(np.r_[True, labels[1:] != labels[:-1]])
+    lo = [np.minimum.reduceat(x, starts) for x in coords]
+    hi = [np.maximum.reduceat(x, starts) for x in coords]
+    out = {}
+    for n, label in enumerate(labels[starts].tolist()):
+        s = tuple(slice(int(lo[k][n]), int(hi[k][n]) + 1) for k in range(3))
+        out[int(label)] = s[::-1] if transposed else s
+    return dict(sorted(out.items()))
 
 
 def vertebra_box(

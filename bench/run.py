@@ -234,7 +234,142 @@ def case_preprocess(quick: bool) -> list[dict]:
     ]
 
 
-CASES = {"heatmaps": case_heatmaps, "loading": case_loading, "preprocess": case_preprocess}
+def realistic_cohort(root: Path, n: int = 3) -> Path:
+    """``n`` CT-sized scans (512x512x300, 0.7x0.7x1.0 mm, axis-aligned LPS) with phantom T11-L5 and A-G files.
+
+    A synth phantom of T10-L5 is embedded in a full-size field of view (body outline, soft tissue, air,
+    noise) so reading and decompressing cost what a clinical scan costs. Written once, then reused.
+    """
+    from alcpp_data import synth
+    from alcpp_data.geometry import index_to_world
+
+    if (root / "done").exists():
+        return root
+    if root.exists():
+        shutil.rmtree(root)
+    shape = (512, 512, 300)
+    for i in range(n):
+        ph = synth.make_phantom(100 + i, axcodes="LPS", spacing=(0.7, 0.7, 1.0), oblique_deg=0.0,
+                                levels=("T11", "T12", "L1", "L2", "L3", "L4", "L5"))
+        rng = np.random.default_rng(i)
+        big = np.full(shape, -1024, dtype=np.int16)
+        yy, xx = np.mgrid[: shape[0], : shape[1]]
+        body = ((yy - 256) / 240.0) ** 2 + ((xx - 256) / 170.0) ** 2 <= 1
+        tissue = rng.normal(40, 20, size=(shape[0], shape[1], 1)).astype(np.float32)
+        big[body] = np.rint(tissue[body]).astype(np.int16)
+        off = [(B - s) // 2 for B, s in zip(shape, ph.ct.shape)]
+        if any(o < 0 for o in off):
+            raise RuntimeError(f"phantom {ph.ct.shape} does not fit {shape}")
+        sl = tuple(slice(o, o + s) for o, s in zip(off, ph.ct.shape))
+        big[sl] = ph.ct
+        mask = np.zeros(shape, dtype=np.uint8)
+        mask[sl] = ph.mask
+        aff = ph.affine_ras.copy()
+        aff[:3, 3] = index_to_world(-np.asarray(off, dtype=float), ph.affine_ras)
+        big_ph = synth.Phantom(ct=big, mask=mask, affine_ras=aff, landmarks_ras_mm=ph.landmarks_ras_mm,
+                               centroids_ras_mm=ph.centroids_ras_mm, partial=ph.partial, levels=ph.levels)
+        spec = synth.SubjectSpec(subject=f"bench{i:02d}", seed=100 + i, options={"spacing": (0.7, 0.7, 1.0), "axcodes": "LPS"})
+        synth.write_subject(root, spec, big_ph)
+    (root / "done").write_text("ok")
+    return root
+
+
+def case_build(quick: bool) -> list[dict]:
+    """Whole build per scan vs the decode floor (read CT + mask only), at --jobs 1 and 2."""
+    from alcpp_data.build import BuildConfig, build_dataset
+    from alcpp_data.io.nifti import read_image
+    from alcpp_data.io.verse import find_scans
+
+    n_scans = 2 if quick else 4
+    src = realistic_cohort(WORK / f"cohort{n_scans}", n=n_scans)
+    scans = find_scans(src).scans
+
+    def floor():
+        for r in scans:
+            read_image(r.ct)
+            read_image(r.mask)
+
+    reps = 1 if quick else 3
+    floor_t = timeit(floor, reps)
+    out = []
+    times = {}
+    for jobs in (1, 2):
+        def run():
+            target = WORK / f"ds_jobs{jobs}"
+            shutil.rmtree(target, ignore_errors=True)
+            build_dataset(src, target, BuildConfig(), jobs=jobs, progress=False, log=lambda m: None)
+        times[jobs] = timeit(run, reps, warmup=0)
+    n = len(scans)
+    per_scan = {k: {kk: (vv / n if kk.endswith("_s") else vv) for kk, vv in v.items()} for k, v in times.items()}
+    floor_scan = {kk: (vv / n if kk.endswith("_s") else vv) for kk, vv in floor_t.items()}
+    samples = sum(1 for _ in (WORK / "ds_jobs1" / "shards").iterdir())
+    out.append(row("build per scan, --jobs 1 (vs decode floor)", per_scan[1], floor_scan, "decode floor: read CT + mask",
+                   scans=n, ratio_build_over_floor=per_scan[1]["median_s"] / floor_scan["median_s"],
+                   ct_bytes=int(np.mean([r.ct.stat().st_size for r in scans]))))
+    out.append(row("build per scan, --jobs 2 (wall clock / scans)", per_scan[2], per_scan[1], "the same build at --jobs 1",
+                   scans=n, speedup_jobs2_over_jobs1=times[1]["median_s"] / times[2]["median_s"],
+                   shards_written=samples))
+    return out
+
+
+def case_loader(quick: bool) -> list[dict]:
+    """ShardDataset samples/s with heatmaps (random order), 0 and 2 workers, vs reading the bytes with numpy."""
+    import torch
+    from torch.utils.data import DataLoader
+
+    from alcpp_data import ShardDataset
+    from alcpp_data.build import BuildConfig, build_dataset
+
+    src = WORK / "phantom8"
+    ds_dir = WORK / "ds_loader"
+    if not (ds_dir / "manifest.json").exists():
+        from alcpp_data import synth
+
+        synth.write_cohort(src, 8, 0, progress=False, clean=True)
+        build_dataset(src, ds_dir, BuildConfig(), jobs=2, progress=False, log=lambda m: None)
+    ds = ShardDataset(ds_dir)
+    n = len(ds)
+    rng = np.random.default_rng(0)
+    order = rng.permutation(n).tolist() * (2 if quick else 6)
+
+    def ours():
+        for i in order:
+            ds[i]
+
+    def floor():
+        # The same bytes, numpy only: memory-map the shard, copy the row, convert to float32.
+        for i in order:
+            sh = np.load(ds_dir / ds._shard[i], mmap_mode="r")
+            np.asarray(sh[ds._row[i]], dtype=np.float32)
+
+    t_ours = timeit(ours, 3)
+    t_floor = timeit(floor, 3)
+    n_items = len(order)
+    rows_ = [row("loader: ds[i] with heatmaps, random order (per sample)",
+                 {k: (v / n_items if k.endswith("_s") else v) for k, v in t_ours.items()},
+                 {k: (v / n_items if k.endswith("_s") else v) for k, v in t_floor.items()},
+                 "numpy floor: mmap + copy of the image bytes only",
+                 samples_per_s_per_core=n_items / t_ours["median_s"],
+                 bytes_per_sample_on_disk=int(sum((ds_dir / f).stat().st_size for f in set(ds._shard)) / n))]
+    for workers in (0, 2):
+        dl = DataLoader(ds, batch_size=2, sampler=torch.utils.data.RandomSampler(ds), num_workers=workers,
+                        persistent_workers=workers > 0)
+        for _ in dl:
+            break
+
+        def epoch():
+            for _ in dl:
+                pass
+
+        t = timeit(epoch, 2 if quick else 3, warmup=1)
+        rows_.append(row(f"loader: DataLoader batch 2, {workers} workers (per sample, collated)",
+                         {k: (v / n if k.endswith("_s") else v) for k, v in t.items()}, None, "-",
+                         samples_per_s=n / t["median_s"]))
+    return rows_
+
+
+CASES = {"heatmaps": case_heatmaps, "loading": case_loading, "preprocess": case_preprocess, "build": case_build,
+         "loader": case_loader}
 
 
 def fmt_s(t: dict | None) -> str:

@@ -155,6 +155,26 @@ def test_window_and_resize_agree_with_monai(dtype):
     assert np.abs(ours - monai_out).max() < 1e-5
 
 
+@pytest.mark.parametrize("order", ["C", "F"])
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16, np.int32, np.int64])
+@pytest.mark.parametrize("shape", [(30, 31, 32), (17, 9, 5), (8, 8, 16)])
+def test_label_slices_equal_find_objects(order, dtype, shape):
+    from scipy import ndimage
+
+    rng = np.random.default_rng(sum(shape))
+    mask = np.zeros(shape, dtype=dtype, order=order)
+    for label in rng.choice(np.arange(1, 60), size=6, replace=False):
+        lo = rng.integers(0, np.array(shape) - 1)
+        hi = np.minimum(lo + rng.integers(1, 8, size=3), shape)
+        block = mask[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
+        block[rng.random(block.shape) > 0.3] = label
+    expected = {i + 1: s for i, s in enumerate(ndimage.find_objects(mask)) if s is not None}
+    assert label_slices(mask) == expected
+    assert label_slices(np.zeros(shape, dtype)) == {}
+    view = mask[::2, 1:, :]
+    assert label_slices(view) == {i + 1: s for i, s in enumerate(ndimage.find_objects(view)) if s is not None}
+
+
 def test_label_slices_match_per_label_nonzero():
     rng = np.random.default_rng(2)
     mask = np.zeros((30, 31, 32), dtype=np.uint8)

@@ -89,7 +89,6 @@ def _plane_markup(spec: PlaneSpec, coordinate_system: str) -> dict:
     rot = base[:3, :3]  # columns: axis1, axis2, normal (already in the file's system)
     b = spec.bounds()
     size = [b[1] - b[0], b[3] - b[2], 0.0]
-    center = origin + rot[:, 0] * 0.5 * (b[0] + b[1]) + rot[:, 1] * 0.5 * (b[2] + b[3])
     return {
         "type": "Plane",
         "name": spec.name,
@@ -102,7 +101,7 @@ def _plane_markup(spec: PlaneSpec, coordinate_system: str) -> dict:
         "planeType": "pointNormal",
         "sizeMode": "absolute",
         "autoScalingSizeFactor": 1.0,
-        "center": _round(center),
+        "center": _round(origin),  # Slicer writes the plane's origin here
         "normal": _round(rot[:, 2], 9),
         "size": _round(size),
         "planeBounds": _round(b),

@@ -1,0 +1,187 @@
+"""``alcpp-data grade``: grade predicted cutting planes against reference landmarks (the paper's Table 1).
+
+Two modes:
+
+* ``--reference REF --predicted PRED``: PRED is a plane-markups file (``plan
+  --out``), a plan JSON (``plan --json``) or a landmark / predictions file
+  (planned on the fly); every plane is graded in REF's vertebra frame.
+* ``--noise-study REF``: perturb REF's landmarks with the paper's landmark
+  error, plan, grade against REF; prints Table 1 beside the paper's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import os
+import sys
+from pathlib import Path
+
+from .common import UsageError, emit_json
+
+_EPILOG = """\
+rules: sop/grading.toml (override with --rules); definitions in sop/grading.md.
+exit status: 0 every vertebra graded, 3 some not graded (in one file only, no frame, not planned),
+1 nothing graded, 2 usage error.
+"""
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "grade",
+        help="grade cutting planes A/B/C against reference landmarks (the paper's Table 1)",
+        description="Grade each predicted cutting plane in the reference vertebra's frame by the paper's "
+        "Fig. 7 rules (sop/grading.md), and print the Table 1 counts.",
+        epilog=_EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--reference", nargs="+", metavar="REF", help="reference landmark file(s)")
+    p.add_argument("--predicted", nargs="+", metavar="PRED",
+                   help="plane markups, plan JSON, or landmark/predictions file(s); paired with --reference in order")
+    p.add_argument("--noise-study", nargs="+", metavar="REF",
+                   help="landmark files or folders: perturb, plan and grade against themselves")
+    p.add_argument("--error-mm", type=float, default=0.65, help="noise study: mean 3D landmark error (default 0.65)")
+    p.add_argument("--error-sd-mm", type=float, default=None,
+                   help="noise study: SD of that error (the paper reports 0.70); default: one Gaussian")
+    p.add_argument("--trials", type=int, default=100, help="noise study: perturbations per vertebra (default 100)")
+    p.add_argument("--seed", type=int, default=0, help="noise study: random seed")
+    p.add_argument("--rules", metavar="TOML", help="grading rules (default sop/grading.toml)")
+    p.add_argument("--subject", help="subject to read from CSV files holding several")
+    p.add_argument("--json", metavar="FILE", help="write grades and table as JSON ('-' = stdout)")
+    p.add_argument("--csv", metavar="FILE", help="write one row per graded plane as CSV")
+    p.add_argument("--quiet", action="store_true", help="print only notes and the table")
+    p.set_defaults(func=run)
+
+
+def _write_csv(path: str, grades) -> None:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["subject", "vertebra", "plane", "kind", "grade", "value", "quantity", "angle_deg", "reason"])
+    for g in grades:
+        w.writerow([g.subject or "", g.vertebra, g.plane, g.kind, g.grade, "" if g.value is None else g.value, g.symbol,
+                    "" if g.angle_deg is None else round(g.angle_deg, 3), g.reason or ""])
+    target = Path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = target.with_name(f".{target.name}.tmp-{os.getpid()}")
+    try:
+        tmp.write_text(buf.getvalue(), encoding="utf-8")
+        os.replace(tmp, target)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def _stem(path: str) -> str:
+    name = Path(path).name
+    for suffix in (".mrk.json", ".json", ".fcsv", ".csv"):
+        if name.lower().endswith(suffix):
+            return name[: -len(suffix)]
+    return name
+
+
+def run(args) -> int:
+    from ..grading import RulesError, load_rules
+
+    try:
+        rules = load_rules(args.rules)
+    except RulesError as exc:
+        raise UsageError(str(exc)) from None
+    if args.noise_study:
+        if args.reference or args.predicted:
+            raise UsageError("--noise-study grades landmarks against themselves: leave out --reference/--predicted")
+        return _noise(args, rules)
+    if not args.reference or not args.predicted:
+        raise UsageError("give --reference REF and --predicted PRED (or --noise-study REF)")
+    if len(args.reference) != len(args.predicted):
+        raise UsageError(f"{len(args.reference)} --reference file(s) but {len(args.predicted)} --predicted: they pair in order")
+    return _grade(args, rules)
+
+
+def _grade(args, rules) -> int:
+    from ..grading import GradingReport, format_table, grade_planes
+    from ..io.markups import MarkupsError
+    from ..planning import load_landmarks, load_planes
+
+    out = sys.stderr if args.json == "-" else sys.stdout
+    report = GradingReport()
+    several = len(args.reference) > 1
+    for ref_path, pred_path in zip(args.reference, args.predicted):
+        try:
+            reference = load_landmarks(ref_path, subject=args.subject)
+            loaded = load_planes(pred_path, subject=args.subject)
+        except MarkupsError as exc:
+            raise UsageError(str(exc)) from None
+        subject = _stem(ref_path) if several else None
+        part = grade_planes(reference, loaded.planes, rules, predicted_skipped=loaded.skipped, subject=subject,
+                            reference_name=str(ref_path), predicted_name=str(pred_path))
+        part.notes = loaded.notes + part.notes
+        report.extend(part)
+        if several:
+            print(f"{subject}: {ref_path} vs {pred_path} ({loaded.source}): {len(part.grades)} planes graded", file=out)
+    if not args.quiet:
+        by_vert: dict[tuple, list] = {}
+        for g in report.grades:
+            by_vert.setdefault((g.subject, g.vertebra), []).append(g)
+        for (subject, vert), grades in by_vert.items():
+            cells = []
+            for g in grades:
+                value = "-" if g.value is None else f"{g.value:.3f}"
+                cells.append(f"{g.plane} {g.grade} ({g.symbol} {value}, {g.angle_deg:.1f} deg)")
+            print(f"{(subject + ' ') if subject else ''}{vert:<4} " + "  ".join(cells), file=out)
+            for g in grades:
+                if g.reason:
+                    print(f"    {g.plane}: {g.reason}", file=out)
+    for note in report.notes:
+        print(note, file=out)
+    print(file=out)
+    print(format_table(report.table), file=out)
+    if args.json:
+        emit_json(report.document(rules), args.json)
+    if args.csv:
+        _write_csv(args.csv, report.grades)
+        print(f"wrote {args.csv}", file=out)
+    if not report.grades:
+        return 1
+    return 3 if report.notes else 0
+
+
+def _noise(args, rules) -> int:
+    from ..grading import collect_landmark_sets, format_table, noise_study, paper_table
+
+    out = sys.stderr if args.json == "-" else sys.stdout
+    if args.trials < 1:
+        raise UsageError(f"--trials {args.trials} must be at least 1")
+    if args.error_mm < 0:
+        raise UsageError(f"--error-mm {args.error_mm} must be >= 0")
+    for p in args.noise_study:
+        if not Path(p).exists():
+            raise UsageError(f"{p}: no such file or directory")
+    sets, notes = collect_landmark_sets(args.noise_study)
+    for note in notes:
+        print(note, file=out)
+    if not sets:
+        print("no landmark sets to perturb", file=out)
+        return 1
+    try:
+        study = noise_study([t for _, t in sets], error_mm=args.error_mm, error_sd_mm=args.error_sd_mm,
+                            trials=args.trials, seed=args.seed, rules=rules, progress=not args.quiet)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    sd = "one isotropic Gaussian" if args.error_sd_mm is None else f"SD {args.error_sd_mm:g} mm (log-normal scale mixture)"
+    print(f"noise study: {len(sets)} landmark set(s), {study.vertebrae} vertebrae, {args.trials} trials, seed {args.seed}; "
+          f"error mean {args.error_mm:g} mm, {sd}; measured {study.measured_error_mm:.3f} +- "
+          f"{study.measured_error_sd_mm:.3f} mm", file=out)
+    counts: dict[str, int] = {}
+    for note in study.report.notes:
+        counts[note] = counts.get(note, 0) + 1
+    for note, c in counts.items():
+        print(note if c == 1 else f"{note} (x{c})", file=out)
+    print(file=out)
+    print(format_table(study.table, paper=paper_table(rules.paper), label="noise study"), file=out)
+    if args.json:
+        emit_json(study.document(rules), args.json)
+    if args.csv:
+        _write_csv(args.csv, study.report.grades)
+        print(f"wrote {args.csv}", file=out)
+    return 0 if study.vertebrae else 1
