@@ -351,20 +351,32 @@ def case_loader(quick: bool) -> list[dict]:
                  "numpy floor: mmap + copy of the image bytes only",
                  samples_per_s_per_core=n_items / t_ours["median_s"],
                  bytes_per_sample_on_disk=int(sum((ds_dir / f).stat().st_size for f in set(ds._shard)) / n))]
-    for workers in (0, 2):
-        dl = DataLoader(ds, batch_size=2, sampler=torch.utils.data.RandomSampler(ds), num_workers=workers,
-                        persistent_workers=workers > 0)
-        for _ in dl:
-            break
+    # Floor for collated dense heatmaps: stacking two fresh (7, 72, 128, 128) float32 arrays into a new
+    # batch tensor, i.e. only the memory traffic any loader of dense float32 targets must pay.
+    def collate_floor():
+        for _ in range(n // 2):
+            torch.stack([torch.zeros(7, 72, 128, 128), torch.zeros(7, 72, 128, 128)])
 
-        def epoch():
+    t_cf = timeit(collate_floor, 3)
+    per = lambda t: {k: (v / n if k.endswith("_s") else v) for k, v in t.items()}  # noqa: E731
+    for heat in (True, False):
+        ds_h = ShardDataset(ds_dir, heatmaps=heat)
+        for workers in (0, 2):
+            dl = DataLoader(ds_h, batch_size=2, sampler=torch.utils.data.RandomSampler(ds_h), num_workers=workers,
+                            persistent_workers=workers > 0)
             for _ in dl:
-                pass
+                break
 
-        t = timeit(epoch, 2 if quick else 3, warmup=1)
-        rows_.append(row(f"loader: DataLoader batch 2, {workers} workers (per sample, collated)",
-                         {k: (v / n if k.endswith("_s") else v) for k, v in t.items()}, None, "-",
-                         samples_per_s=n / t["median_s"]))
+            def epoch():
+                for _ in dl:
+                    pass
+
+            t = timeit(epoch, 2 if quick else 3, warmup=1)
+            what = "with heatmaps" if heat else "image + coordinates (targets rendered on the device)"
+            rows_.append(row(f"loader: DataLoader batch 2, {workers} workers, {what} (per sample)", per(t),
+                             per(t_cf) if heat else None, "floor: collating fresh dense float32 heatmaps" if heat else "-",
+                             samples_per_s=n / t["median_s"]))
+            del dl
     return rows_
 
 

@@ -145,10 +145,12 @@ def read_points_text(raw: bytes | str, path: str | os.PathLike | None = None) ->
     """Parse file content (bytes or text); ``path`` only names the file and picks the format."""
     path = None if path is None else Path(path)
     if isinstance(raw, bytes):
+        # UTF-16 with a byte-order mark is what spreadsheet tools write as "Unicode text"
+        encoding = "utf-16" if raw[:2] in (b"\xff\xfe", b"\xfe\xff") else "utf-8-sig"
         try:
-            text = raw.decode("utf-8-sig")
+            text = raw.decode(encoding)
         except UnicodeDecodeError as exc:
-            raise MarkupsError(path, "unreadable", f"not UTF-8 text (byte {exc.start})") from None
+            raise MarkupsError(path, "unreadable", f"not {encoding.split('-sig')[0].upper()} text (byte {exc.start})") from None
     else:
         text = raw
     if "\x00" in text:

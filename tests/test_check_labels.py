@@ -1,0 +1,162 @@
+"""``alcpp-data check-labels``: what a user runs and reads (exit statuses, table, --json, --png, trees)."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from alcpp_data.cli import main
+from alcpp_data.io.markups import points_document
+from alcpp_data.synth import SubjectSpec, write_subject
+
+REPO = Path(__file__).resolve().parents[1]
+SCHEMA = json.loads((REPO / "sop" / "findings.schema.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def tree(tmp_path_factory):
+    """A two-subject VerSe tree on coarse grids: subject t001 clean, t002 with L3's C and F labels swapped."""
+    root = tmp_path_factory.mktemp("verse")
+    files = []
+    for sid, seed, ax in (("t001", 1, "LPS"), ("t002", 2, "PIR")):
+        spec = SubjectSpec(sid, seed, dict(axcodes=ax, spacing=(2.0, 2.0, 2.0), levels=("L2", "L3", "L4")))
+        files.append(write_subject(root, spec))
+    doc = json.loads(files[1].landmarks.read_text())
+    for cp in doc["markups"][0]["controlPoints"]:
+        cp["label"] = {"L3-C": "L3-F", "L3-F": "L3-C"}.get(cp["label"], cp["label"])
+    files[1].landmarks.write_text(json.dumps(doc))
+    return root, files
+
+
+def cli(capsys, *args) -> tuple[int, str, str]:
+    rc = main(["check-labels", *map(str, args)])
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def flat(text: str) -> str:
+    """The printed text with line wrapping undone."""
+    return " ".join(text.split())
+
+
+def test_clean_file_with_its_images_exits_0(capsys, tree):
+    _, files = tree
+    f = files[0]
+    rc, out, _ = cli(capsys, f.landmarks, "--ct", f.ct, "--mask", f.mask)
+    assert rc == 0
+    assert "0 errors" in out and "skipped" not in out
+
+
+def test_without_images_the_image_checks_are_said_to_be_skipped(capsys, tree):
+    rc, out, _ = cli(capsys, tree[1][0].landmarks)
+    assert rc == 0
+    assert "skipped: outside-image (no CT given, 1 file)" in flat(out)
+    assert "skipped: vertebra-not-in-mask, off-vertebra, not-annotated (no mask given, 1 file)" in flat(out)
+
+
+def test_swapped_pair_says_what_is_wrong_and_what_to_do(capsys, tree):
+    f = tree[1][1]
+    rc, out, _ = cli(capsys, f.landmarks, "--ct", f.ct, "--mask", f.mask)
+    assert rc == 1
+    assert "left-right [C]" in out and "C and F look swapped" in flat(out)
+    assert "-> swap the labels L3-C and L3-F" in flat(out)
+    assert re.search(r"-\d+\.\d mm \(allowed >= 2 mm\)", out)  # measured value against the bound
+    assert all(len(line) <= 100 for line in out.splitlines() if not line.startswith("/"))
+
+
+def test_tree_json_validates_and_groups_by_file(capsys, tree, tmp_path):
+    import jsonschema
+
+    root, files = tree
+    out_json = tmp_path / "f.json"
+    rc, out, err = cli(capsys, root, "--json", out_json, "--quiet")
+    assert rc == 1
+    doc = json.loads(out_json.read_text())
+    jsonschema.validate(doc, SCHEMA)
+    assert doc["summary"]["files"] == 2 and doc["summary"]["files_with_errors"] == 1
+    errors = [f for f in doc["findings"] if f["severity"] == "error"]
+    assert {(f["rule"], f["vertebra"], f["landmark"], f["subject"]) for f in errors} == {
+        ("left-right", "L3", "C", "sub-t002"), ("left-right", "L3", "F", "sub-t002")}
+    assert all(f["file"] == str(files[1].landmarks.resolve()) for f in errors)
+    assert "sub-t002" in out and "checked 2 files" in out
+
+
+def test_json_to_stdout_is_pure_json(capsys, tree):
+    rc, out, err = cli(capsys, tree[1][1].landmarks, "--json", "-")
+    assert rc == 1
+    doc = json.loads(out)
+    assert doc["summary"]["exit_status"] == 1 and "checked 1 file" in err
+
+
+def test_png_writes_one_picture_per_located_finding(capsys, tree, tmp_path):
+    import matplotlib.image as mpimg
+
+    f = tree[1][1]
+    rc, out, _ = cli(capsys, f.landmarks, "--ct", f.ct, "--mask", f.mask, "--png", tmp_path / "qc", "--json",
+                     tmp_path / "f.json")
+    pngs = sorted((tmp_path / "qc").glob("*.png"))
+    located = [x for x in json.loads((tmp_path / "f.json").read_text())["findings"] if x["position_ras_mm"]]
+    assert len(pngs) == len(located) == 2
+    assert "wrote 2 QC pictures" in out
+    img = mpimg.imread(pngs[0])
+    assert img.shape[0] < 400 and img.shape[1] < 800 and img.std() > 0.05  # small, and not blank
+    assert any("_L3_left-right_C" in p.name for p in pngs)
+
+
+def test_usage_errors_exit_2(capsys, tree, tmp_path):
+    root, files = tree
+    assert cli(capsys, tmp_path / "nope.mrk.json")[0] == 2
+    assert cli(capsys, root, "--ct", files[0].ct)[0] == 2  # --ct goes with one file
+    bad = tmp_path / "bad.nii.gz"
+    bad.write_bytes(b"\x1f\x8b junk")
+    rc, _, err = cli(capsys, files[0].landmarks, "--ct", bad)
+    assert rc == 2 and "bad.nii.gz" in err
+    assert cli(capsys, files[0].ct)[0] == 2  # an image given as PATH
+    broken_sop = tmp_path / "sop.toml"
+    broken_sop.write_text("[rules]\n")
+    rc, _, err = cli(capsys, files[0].landmarks, "--sop", broken_sop)
+    assert rc == 2 and "sop.toml" in err
+
+
+def test_warnings_pass_unless_strict(capsys, tmp_path, tree):
+    doc = json.loads(tree[1][0].landmarks.read_text())
+    del doc["markups"][0]["coordinateSystem"]
+    p = tmp_path / "w_landmarks.mrk.json"
+    p.write_text(json.dumps(doc))
+    rc, out, _ = cli(capsys, p)
+    assert rc == 0 and "WARNING  coordinate-system" in out
+    assert cli(capsys, p, "--strict")[0] == 1
+
+
+def test_a_tree_of_many_files_reports_every_one(capsys, tmp_path):
+    """300 landmark files, every seventh broken, none with a CT: all are checked and reported."""
+    root = tmp_path / "big"
+    (root / "rawdata").mkdir(parents=True)
+    tab = np.array([[-3.0, 14.0, 40.0], [-3.0, -20.0, 40.0], [-15.0, -28.0, 45.0], [-20.0, -27.0, 38.0],
+                    [14.0, -27.0, 38.0], [9.0, -28.0, 45.0], [-3.0, -20.5, 27.0]])
+    labels = [f"L3-{k}" for k in "ABCDEFG"]
+    broken = 0
+    for i in range(300):
+        d = root / "derivatives" / f"sub-s{i:03d}"
+        d.mkdir(parents=True)
+        p = d / f"sub-s{i:03d}_landmarks.mrk.json"
+        if i % 7 == 3:
+            p.write_text('{"markups": [{"type": "Fiducial", "controlPoints": [')
+            broken += 1
+        else:
+            p.write_text(json.dumps(points_document(labels, tab)))
+    (root / "derivatives" / "notes_landmarks.csv").write_text("vertebra,landmark,x,y,z\n")  # no coordinate system
+    rc, out, err = cli(capsys, root, "--json", tmp_path / "f.json", "--jobs", "2")
+    doc = json.loads((tmp_path / "f.json").read_text())
+    assert rc == 1
+    assert doc["summary"]["files"] == 301
+    assert doc["summary"]["by_rule"]["unreadable"] == broken
+    assert doc["summary"]["by_rule"]["coordinate-system"] == 1
+    assert doc["summary"]["by_rule"]["scan-files"] == 301  # none has a CT
+    assert doc["summary"]["files_with_errors"] == broken + 1
+    assert {f["rule"] for f in doc["findings"]} == {"unreadable", "coordinate-system", "scan-files"}
+    assert "check-labels" in err  # the progress bar
