@@ -24,9 +24,16 @@ $(VENV)/.installed: pyproject.toml
 	$(PY) -m pip install --quiet -e '.[dev]'
 	touch $@
 
-dataset: install
-	$(CLI) synth data/phantom --subjects $(SUBJECTS) --seed 0
-	$(CLI) build data/phantom data/dataset --jobs $(JOBS)
+# The phantom cohort has vertebrae cut by the field of view on purpose: the build skips them and
+# exits 3 ("some skipped"), which is the expected outcome here.
+dataset: data/phantom/dataset_description.json
+	$(CLI) build data/phantom data/dataset --jobs $(JOBS) --quiet; rc=$$?; \
+	  if [ $$rc -ne 0 ] && [ $$rc -ne 3 ]; then exit $$rc; fi
+	$(CLI) verify data/dataset --quiet
+
+# Synthesised once; a rerun of `make dataset` then reuses every finished scan of the build.
+data/phantom/dataset_description.json: | $(VENV)/.installed
+	$(CLI) synth data/phantom --subjects $(SUBJECTS) --seed 0 --force
 
 test: install
 	$(PY) -m pytest -q -n $(JOBS) --dist loadfile

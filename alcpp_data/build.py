@@ -229,13 +229,13 @@ def _skip(rec: ScanRecord, vertebra: str | None, file: Path | None, reason: str,
     }
 
 
-def _check_landmarks(pf, ct, mask, affine, subject, cfg) -> tuple[dict[str | None, list[dict]], list[dict]]:
+def _check_landmarks(pf, ct, mask, affine, subject, cfg, slices) -> tuple[dict[str | None, list[dict]], list[dict]]:
     """Run the SOP checks when the label checker is installed: ({vertebra: blocking findings}, all findings)."""
     try:
         from .sop import check_points
     except ImportError:
         return {}, []
-    findings = check_points(pf, ct=ct, mask=mask, affine_ras=affine, subject=subject)
+    findings = check_points(pf, ct=ct, mask=mask, affine_ras=affine, subject=subject, slices=slices)
     blocking: dict[str | None, list[dict]] = {}
     all_f = []
     for f in findings:
@@ -302,7 +302,7 @@ def process_scan(rec: ScanRecord, cfg: BuildConfig, src_root: Path, out_root: Pa
             notes.append(f"{rec.landmarks}: {reason}")
         if pf is not None:
             table = landmark_table(pf, subject=rec.subject if pf.format == "csv" else None)
-            blocking, record["findings"] = _check_landmarks(pf, ct_img, mask, affine, rec.subject, cfg)
+            blocking, record["findings"] = _check_landmarks(pf, ct_img, mask, affine, rec.subject, cfg, slices)
             for name in table:
                 if name not in present:
                     skipped.append(_skip(rec, name, rec.landmarks, f"the landmark file names {name}, which the mask does not hold"))

@@ -548,6 +548,7 @@ def check_points(
     affine_ras: np.ndarray | None = None,
     sop: Sop | None = None,
     subject: str | None = None,
+    slices: dict[int, tuple[slice, slice, slice]] | None = None,
 ) -> list[Finding]:
     """Run every SOP rule on one landmark file.
 
@@ -559,6 +560,7 @@ def check_points(
     affine_ras : (4, 4) the mask's index -> RAS mm (default: the CT's; the build passes the shared grid)
     sop : the rules (default :func:`load_sop`)
     subject : keep only points of this subject (CSV files) or without one; names the findings
+    slices : the mask's label bounding slices if already computed (:func:`alcpp_data.sample.label_slices`)
 
     Returns
     -------
@@ -581,7 +583,7 @@ def check_points(
     if not points and not any(n.rule == "no-point-list" for n in pf.notes):
         whose = f" for subject {subject}" if pf.points else ""
         emit("missing-landmark", f"the file holds no control points{whose}: nothing to check", landmark=None)
-    mask_info = _MaskInfo(mask, affine_ras) if mask is not None else None
+    mask_info = _MaskInfo(mask, affine_ras, slices) if mask is not None else None
     # Wild coordinates (1e308) overflow to inf/NaN, which the rules then report; numpy need not warn.
     with np.errstate(over="ignore", invalid="ignore", divide="ignore", under="ignore"):
         for subj, cps in groups.items():
@@ -824,7 +826,7 @@ def _label_rules(cps: list[ControlPoint], emit: _Emit, sop: Sop) -> dict[str, _V
 class _MaskInfo:
     """A mask with its affine and, computed once, every label's bounding slices."""
 
-    def __init__(self, mask: np.ndarray, affine_ras: np.ndarray):
+    def __init__(self, mask: np.ndarray, affine_ras: np.ndarray, slices=None):
         from .sample import label_slices
 
         m = np.asarray(mask)
@@ -837,7 +839,10 @@ class _MaskInfo:
         self.mask = m
         self.affine_ras = np.asarray(affine_ras, dtype=np.float64)
         # One find_objects pass, in memory order (sample.label_slices): NIfTI masks are Fortran-ordered.
-        self.slices = label_slices(m) if m.size else {}
+        if slices is not None and m is mask:
+            self.slices = dict(slices)
+        else:
+            self.slices = label_slices(m) if m.size else {}
 
     def labels(self) -> set[int]:
         return set(self.slices)
