@@ -38,7 +38,7 @@ from typing import Callable, Iterable, Sequence
 import numpy as np
 
 from . import __version__
-from .geometry import grids_match
+from .geometry import grids_match, reorder_onto_grid
 from .heatmaps import NORMALIZATIONS, gaussian_heatmaps
 from .io.markups import MarkupsError, read_points, write_json_atomic
 from .io.nifti import ImageReadError, read_image
@@ -207,6 +207,8 @@ def _fingerprint(paths: Iterable[Path | None]) -> dict:
         try:
             st = p.stat()
             out[str(p)] = [st.st_size, st.st_mtime_ns]
+            if p.is_dir():  # a DICOM series folder: its files, which may change in place
+                out[str(p)] = sorted([e.name, e.stat().st_size, e.stat().st_mtime_ns] for e in os.scandir(p) if e.is_file())
         except OSError:
             out[str(p)] = None
     return out
@@ -275,6 +277,10 @@ def process_scan(rec: ScanRecord, cfg: BuildConfig, src_root: Path, out_root: Pa
         skipped.append(_skip(rec, None, rec.mask, str(exc).split(": ", 1)[-1]))
         return record
     mismatch = grids_match(ct_img.affine_ras, ct_img.shape, mask_aff, mask.shape)
+    if mismatch:  # the same grid in another voxel order (a DICOM CT and a NIfTI mask) is taken as it is
+        same = reorder_onto_grid(mask, mask_aff, ct_img.affine_ras, ct_img.shape)
+        if same is not None:
+            mask, mask_aff, mismatch = same, ct_img.affine_ras, None
     if mismatch:
         skipped.append(_skip(rec, None, rec.mask, f"CT and mask grids differ ({mismatch}); CT is {rec.ct}"))
         return record

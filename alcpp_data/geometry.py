@@ -50,6 +50,7 @@ __all__ = [
     "signed_permutation",
     "reorientation_matrix",
     "grids_match",
+    "reorder_onto_grid",
 ]
 
 #: The positive RAS direction and its opposite for each world axis.
@@ -321,3 +322,54 @@ def grids_match(
     if dist > limit:
         return f"affines differ: grid corners up to {dist:.3g} mm apart (tolerance {limit:.3g} mm)"
     return None
+
+
+def reorder_onto_grid(
+    array: np.ndarray,
+    affine_ras: np.ndarray,
+    target_affine_ras: np.ndarray,
+    target_shape: Sequence[int],
+    tol_voxel: float = 0.1,
+) -> np.ndarray | None:
+    """The same voxels in another grid's axis order, or None when the grids are not the same.
+
+    A DICOM-read CT and a mask converted to NIfTI by another tool often hold
+    the same voxel centres with axes permuted or flipped (e.g. ``(x, y, z)``
+    LPS vs LAS). When every voxel centre of ``array``'s grid is a voxel centre
+    of the target grid (within ``tol_voxel`` voxels) and the shapes agree
+    once permuted, the array is transposed and flipped onto the target grid:
+    exact, no interpolation.
+
+    Parameters
+    ----------
+    array : (I, J, K) voxels on ``affine_ras``
+    affine_ras : (4, 4) index -> RAS mm of ``array``
+    target_affine_ras : (4, 4), target_shape : 3 ints, the grid to land on
+
+    Returns
+    -------
+    (target_shape) view of ``array`` (transposes and flips only), or None.
+    """
+    target_shape = tuple(int(s) for s in target_shape[:3])
+    m = index_map(affine_ras, target_affine_ras)  # target index -> source index
+    sp = signed_permutation(m[:3, :3], tol=1e-3)
+    if sp is None:
+        return None
+    perm, diag = sp
+    if np.any(np.abs(np.abs(diag) - 1.0) * max(target_shape) > tol_voxel):
+        return None
+    exact = np.eye(4)
+    exact[:3, :3] = 0.0
+    for k, (p, d) in enumerate(zip(perm, diag)):
+        if array.shape[p] != target_shape[k]:
+            return None
+        sign = 1.0 if d > 0 else -1.0
+        exact[p, k] = sign
+        exact[p, 3] = 0.0 if sign > 0 else array.shape[p] - 1
+    corners = np.array([[*c, 1.0] for c in product(*[(0.0, n - 1.0) for n in target_shape])])
+    dev = np.abs(corners @ m.T - corners @ exact.T)[:, :3].max()
+    if dev > tol_voxel:
+        return None
+    out = np.transpose(array, [int(p) for p in perm])
+    flips = tuple(k for k, d in enumerate(diag) if d < 0)
+    return np.flip(out, axis=flips) if flips else out

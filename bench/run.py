@@ -380,8 +380,77 @@ def case_loader(quick: bool) -> list[dict]:
     return rows_
 
 
+def case_shard_formats(quick: bool) -> list[dict]:
+    """The shard-format decision: read time per random sample and bytes per sample, same images."""
+    import io as _io
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from alcpp_data import ShardDataset
+    from alcpp_data.build import BuildConfig, build_dataset
+    from alcpp_data.shards import dequantize
+
+    ds_dir = WORK / "ds_loader"
+    if not (ds_dir / "manifest.json").exists():
+        case_loader(True)
+    ds = ShardDataset(ds_dir, heatmaps=False)
+    imgs = np.stack([ds[i]["image"] for i in range(len(ds))])
+    n = len(imgs)
+    fmt_dir = WORK / "formats"
+    shutil.rmtree(fmt_dir, ignore_errors=True)
+    fmt_dir.mkdir(parents=True)
+    q = np.rint(imgs * 65535).astype(np.uint16)
+    np.save(fmt_dir / "u16.npy", q)
+    np.save(fmt_dir / "f16.npy", imgs.astype(np.float16))
+    np.savez_compressed(fmt_dir / "u16.npz", **{f"s{i}": q[i] for i in range(n)})
+    table = pa.table({"image": pa.array([q[i].tobytes() for i in range(n)], type=pa.binary())})
+    pq.write_table(table, fmt_dir / "u16_zstd.parquet", compression="zstd", row_group_size=1)
+    order = np.random.default_rng(0).permutation(n).tolist() * (1 if quick else 3)
+    reps = 3
+
+    def read_npy():
+        m = np.load(fmt_dir / "u16.npy", mmap_mode="r")
+        for i in order:
+            dequantize(m[i])
+
+    def read_f16():
+        m = np.load(fmt_dir / "f16.npy", mmap_mode="r")
+        for i in order:
+            np.asarray(m[i], dtype=np.float32)
+
+    def read_npz():
+        z = np.load(fmt_dir / "u16.npz")
+        for i in order:
+            dequantize(z[f"s{i}"])
+
+    def read_parquet():
+        f = pq.ParquetFile(fmt_dir / "u16_zstd.parquet")
+        for i in order:
+            b = f.read_row_group(i, columns=["image"]).column(0)[0].as_py()
+            dequantize(np.frombuffer(b, dtype=np.uint16).reshape(72, 128, 128))
+
+    rows_ = []
+    base = None
+    for name, fn, path, note in [
+        ("npy uint16, memory-mapped (chosen)", read_npy, "u16.npy", "exact to 7.7e-6"),
+        ("npy float16, memory-mapped", read_f16, "f16.npy", "error up to 2.4e-4 near 1.0"),
+        ("npz uint16, deflate", read_npz, "u16.npz", "inflates a whole member per read"),
+        ("parquet uint16, zstd, one row group per sample", read_parquet, "u16_zstd.parquet", "decompresses per read"),
+    ]:
+        t = timeit(fn, reps)
+        per = {k: (v / len(order) if k.endswith("_s") else v) for k, v in t.items()}
+        size = (fmt_dir / path).stat().st_size / n
+        if base is None:
+            base = per
+            rows_.append(row(f"shard read: {name}", per, None, "-", bytes_per_sample=int(size), note=note))
+        else:
+            rows_.append(row(f"shard read: {name}", base, per, name, bytes_per_sample=int(size), note=note))
+    return rows_
+
+
 CASES = {"heatmaps": case_heatmaps, "loading": case_loading, "preprocess": case_preprocess, "build": case_build,
-         "loader": case_loader}
+         "loader": case_loader, "shards": case_shard_formats}
 
 
 def fmt_s(t: dict | None) -> str:

@@ -121,7 +121,7 @@ def check_file_text(text, name="x.mrk.json"):
     import tempfile
 
     p = Path(tempfile.mkdtemp()) / name
-    p.write_text(text) if isinstance(text, str) else p.write_bytes(text)
+    p.write_text(text, encoding="utf-8") if isinstance(text, str) else p.write_bytes(text)
     return check_file(p)
 
 
@@ -256,7 +256,7 @@ def test_random_fcsv_never_raises(tmp_path, head, body):
     text = head + "\n" + "\n".join(body) + "\n"
     read_or_refuse(text, "a.fcsv")
     p = tmp_path / "a.fcsv"
-    p.write_text(text)
+    p.write_text(text, encoding="utf-8")
     assert all(f.rule != "internal-error" for f in check_file(p))
 
 

@@ -60,8 +60,16 @@ def _inflate(raw: bytes) -> bytes:
 
 
 def read_header(path: str | os.PathLike) -> nib.Nifti1Image:
-    """Open a NIfTI file lazily (header only) or raise :class:`ImageReadError`."""
+    """Open a NIfTI file lazily (header only) or raise :class:`ImageReadError`.
+
+    A DICOM series (a folder or one of its files) gives a
+    :class:`~alcpp_data.io.dicom.DicomGrid` instead, with the same ``shape`` and ``affine``.
+    """
     path = Path(path)
+    from .dicom import is_dicom_path, read_dicom_header
+
+    if is_dicom_path(path):
+        return read_dicom_header(path)  # type: ignore[return-value]
     if not path.exists():
         raise ImageReadError(f"{path}: file not found")
     try:
@@ -74,7 +82,9 @@ def read_header(path: str | os.PathLike) -> nib.Nifti1Image:
 
 
 def read_image(path: str | os.PathLike, *, fast: bool = True) -> Image:
-    """Read a 3D NIfTI image (``.nii`` or ``.nii.gz``).
+    """Read a 3D NIfTI image (``.nii`` or ``.nii.gz``), or a DICOM CT series (folder or one of its files).
+
+    A DICOM series goes to :func:`alcpp_data.io.dicom.read_dicom_series`.
 
     Parameters
     ----------
@@ -91,6 +101,10 @@ def read_image(path: str | os.PathLike, *, fast: bool = True) -> Image:
         Missing file, bad header, truncated or corrupt data, more than 3 non-trivial dimensions.
     """
     path = Path(path)
+    from .dicom import is_dicom_path, read_dicom_series
+
+    if is_dicom_path(path):
+        return read_dicom_series(path)
     img = read_header(path)
     shape = tuple(int(s) for s in img.shape)
     if len(shape) < 3:

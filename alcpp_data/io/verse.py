@@ -193,7 +193,7 @@ def _from_table(path: Path) -> Discovery:
         if ct is None or not row.get("subject"):
             out.problems.append((path, f"line {n}: subject and ct are required"))
             continue
-        stem = _strip_image_ext(ct.name) or ct.stem
+        stem = ct.name if ct.is_dir() else (_strip_image_ext(ct.name) or ct.stem)  # a folder: a DICOM series
         scan_id = row.get("scan_id") or (stem[:-3] if stem.endswith("_ct") else stem)
         if scan_id in seen:
             out.problems.append((path, f"line {n}: scan id {scan_id} repeats an earlier row ({seen[scan_id]}); ignored"))
