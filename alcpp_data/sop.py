@@ -40,7 +40,7 @@ from typing import Iterable, Iterator, Mapping, Sequence
 
 import numpy as np
 
-from .geometry import grids_match, voxel_sizes, world_to_index
+from .geometry import grids_match, reorder_onto_grid, voxel_sizes, world_to_index
 from .io.markups import ControlPoint, MarkupsError, PointFile, read_points
 from .landmarks import LETTERS, NAMES, format_label, parse_label
 from .vertebrae import NAME_TO_LABEL, VERSE_NAMES, label_of, normalise_name, region_of, sort_key
@@ -1594,6 +1594,8 @@ def inspect_file(
             report.skipped[r] = "no mask found" if in_tree else "no mask given"
     if ct is not None and mask is not None:
         why = grids_match(ct.affine_ras, ct.shape, mask_affine, mask.shape)
+        if why and reorder_onto_grid(mask, mask_affine, ct.affine_ras, ct.shape) is not None:
+            why = None  # the same voxels in another axis order: build reorders them exactly
         if why:
             emit("image-grid", f"CT {ct_path} and mask {mask_path} lie on different grids ({why})")
     try:

@@ -487,15 +487,20 @@ def test_check_file_reports_unreadable_files_and_images(tmp_path, lumbar):
     assert rules(found) == {"image-unreadable"}
     rep = sopmod.inspect_file(good, ct_path=junk)
     assert rep.skipped["outside-image"] == "the CT could not be read"
-    # a mask on another grid is a warning; each image is used with its own affine
+    # the same voxels in another axis order are the same grid (build reorders them): no finding
     ctp = write_image(tmp_path / "c.nii.gz", lumbar.ct, lumbar.affine_ras)
     m2 = lumbar.mask[:, :, ::-1]
     aff2 = lumbar.affine_ras.copy()
     aff2[:3, 2] *= -1
     aff2[:3, 3] = lumbar.affine_ras[:3, :3] @ [0, 0, lumbar.mask.shape[2] - 1] + lumbar.affine_ras[:3, 3]
     mp = write_image(tmp_path / "m.nii.gz", m2, aff2)
-    found = check_file(good, ct_path=ctp, mask_path=mp)
-    assert [(f.rule, f.severity) for f in found] == [("image-grid", "warning")]
+    assert check_file(good, ct_path=ctp, mask_path=mp) == []
+    # a mask on another grid (shifted by a few voxels) is a warning; each image is used with its own affine
+    aff3 = lumbar.affine_ras.copy()
+    aff3[:3, 3] += lumbar.affine_ras[:3, :3] @ [0.0, 0.0, 2.5]
+    mp3 = write_image(tmp_path / "m3.nii.gz", lumbar.mask, aff3)
+    found = check_file(good, ct_path=ctp, mask_path=mp3)
+    assert ("image-grid", "warning") in [(f.rule, f.severity) for f in found]
 
 
 def test_internal_errors_become_findings(tmp_path, monkeypatch, lumbar):
