@@ -1217,27 +1217,6 @@ def centroid_document(
     return doc
 
 
-def _write_float_sform_only(path: Path, mask: np.ndarray, affine: np.ndarray) -> Path:
-    """The mask as float64 with only the sform set (qform code 0), written atomically."""
-    import nibabel as nib
-
-    from .io.nifti import atomic_path
-
-    img = nib.Nifti1Image(mask.astype(np.float64), None)
-    img.header.set_xyzt_units("mm", "sec")
-    img.set_sform(np.asarray(affine, dtype=np.float64), code=1)
-    img.set_qform(None, code=0)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = atomic_path(path)
-    try:
-        nib.save(img, str(tmp))
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return path
-
-
 def write_subject(out_dir: str | os.PathLike, spec: SubjectSpec, phantom: Phantom | None = None) -> SubjectFiles:
     """Write one subject in the VerSe 2020 subject-based layout under ``out_dir``.
 
@@ -1258,7 +1237,7 @@ def write_subject(out_dir: str | os.PathLike, spec: SubjectSpec, phantom: Phanto
     ct_path = write_image(raw / f"{spec.prefix}_ct.nii.gz", phantom.ct, phantom.affine_ras, dtype=np.int16)
     mask_path = der / f"{spec.prefix}_seg-vert_msk.nii.gz"
     if spec.mask_float_sform_only:
-        _write_float_sform_only(mask_path, phantom.mask, phantom.affine_ras)
+        write_image(mask_path, phantom.mask, phantom.affine_ras, dtype=np.float64, qform=False)  # as VerSe's sample
     else:
         write_image(mask_path, phantom.mask, phantom.affine_ras, dtype=np.uint8)
     ctd_path = write_json_atomic(

@@ -158,18 +158,26 @@ def atomic_path(path: str | os.PathLike) -> Path:
     return path.with_name(f".{path.name}.tmp-{os.getpid()}{suffix}")
 
 
-def write_image(path: str | os.PathLike, array: np.ndarray, affine_ras: np.ndarray, *, dtype=None) -> Path:
+def write_image(
+    path: str | os.PathLike, array: np.ndarray, affine_ras: np.ndarray, *, dtype=None, qform: bool = True
+) -> Path:
     """Write a NIfTI image atomically (temporary name, then rename).
 
-    ``affine_ras`` goes into both sform and qform (code 1, scanner). Returns the path.
+    ``affine_ras`` goes into the sform (code 1, scanner) and, unless ``qform`` is
+    False, the qform too (``qform=False`` leaves qform code 0, as some VerSe masks
+    are stored). Returns the path.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     data = np.asarray(array if dtype is None else np.asarray(array).astype(dtype))
-    img = nib.Nifti1Image(data, np.asarray(affine_ras, dtype=np.float64))
+    affine = np.asarray(affine_ras, dtype=np.float64)
+    img = nib.Nifti1Image(data, affine)
     img.header.set_xyzt_units("mm", "sec")
-    img.set_sform(img.affine, code=1)
-    img.set_qform(img.affine, code=1)
+    img.set_sform(affine, code=1)
+    if qform:
+        img.set_qform(affine, code=1)
+    else:
+        img.set_qform(None, code=0)
     tmp = atomic_path(path)
     try:
         nib.save(img, str(tmp))
