@@ -1,0 +1,99 @@
+"""``alcpp-data train DATASET --out RUN`` and ``alcpp-data train-smoke``: SPU-Net training."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from .common import UsageError
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "train",
+        help="train SPU-Net on a built dataset (checkpoints, metrics, loss curve)",
+        description="Train SPU-Net on DATASET (alcpp-data build output): MSE on peak-1 Gaussian targets, Adam, "
+        "step decay; validation each epoch; RUN/best.pt, RUN/last.pt, RUN/metrics.json, RUN/metrics.csv, "
+        "RUN/steps.csv, RUN/loss.png; the test split is evaluated with best.pt at the end. "
+        "Exit status: 0 done, 2 usage error or refused input.",
+    )
+    p.add_argument("dataset", help="dataset folder (alcpp-data build output)")
+    p.add_argument("--out", required=True, metavar="RUN", help="run folder to write")
+    p.add_argument("--epochs", type=int, default=200, help="epochs (default 200, as the paper)")
+    p.add_argument("--batch-size", type=int, default=2, help="samples per step (default 2)")
+    p.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate (default 1e-3)")
+    p.add_argument("--lr-step", type=int, default=40, help="epochs between learning-rate decays (default 40)")
+    p.add_argument("--lr-gamma", type=float, default=0.5, help="learning-rate factor at each decay (default 0.5)")
+    p.add_argument("--width", type=int, default=16, help="channels of the first stage, doubled per halving (default 16)")
+    p.add_argument("--head-channels", type=int, default=None, help="SPU head channel count (default: --width)")
+    p.add_argument("--device", default="auto", help="auto (CUDA when present), cpu or cuda (default auto)")
+    p.add_argument("--workers", type=int, default=0, help="DataLoader worker processes (default 0)")
+    p.add_argument("--max-steps", type=int, default=None, help="stop after this many optimizer steps in total")
+    p.add_argument("--seed", type=int, default=0, help="seed of the weights and the sample order (default 0)")
+    p.add_argument("--amp", action=argparse.BooleanOptionalAction, default=None,
+                   help="mixed precision (default: on for CUDA, off for CPU; CPU uses bf16)")
+    p.add_argument("--channels-last", action=argparse.BooleanOptionalAction, default=True,
+                   help="channels-last 3D memory layout (default on: faster on CPU and GPU)")
+    p.add_argument("--resume", action="store_true", help="continue the run in RUN from RUN/last.pt")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=run)
+
+    s = sub.add_parser(
+        "train-smoke",
+        help="end-to-end check in about a minute on CPU: synth, build, train, evaluate, predict",
+        description="Synthesise a tiny phantom cohort, build it at a small sample size, train a tiny SPU-Net for a "
+        "few steps, evaluate it, predict one scan and read the prediction back (and label-check it). Checks the "
+        "plumbing, not accuracy. Exit status: 0 all stages passed, 1 a stage failed.",
+    )
+    s.add_argument("--out", default="runs/smoke", help="folder for everything it writes (default runs/smoke)")
+    s.add_argument("--steps", type=int, default=30, help="training steps (default 30)")
+    s.add_argument("--subjects", type=int, default=3, help="phantom subjects (default 3)")
+    s.add_argument("--device", default="cpu", help="cpu (default), cuda or auto")
+    s.set_defaults(func=run_smoke)
+
+
+def run(args) -> int:
+    from ..train import TrainConfig, TrainError, format_error_table, train
+
+    try:
+        cfg = TrainConfig(
+            epochs=args.epochs,
+            batch_size=args.batch_size,
+            lr=args.lr,
+            lr_step=args.lr_step,
+            lr_gamma=args.lr_gamma,
+            width=args.width,
+            head_channels=args.head_channels,
+            device=args.device,
+            workers=args.workers,
+            max_steps=args.max_steps,
+            seed=args.seed,
+            amp=args.amp,
+            channels_last=args.channels_last,
+            progress=not args.quiet,
+        )
+        result = train(args.dataset, args.out, cfg, resume=args.resume)
+    except TrainError as exc:
+        raise UsageError(str(exc)) from None
+    last = result.epochs[-1] if result.epochs else {}
+    print(f"{result.run_dir}: {result.steps} steps, {len(result.epochs)} epochs; best {result.best}, last {result.last}")
+    if result.samples_per_s:
+        print(f"training throughput: {result.samples_per_s:.2f} samples/s")
+    if last.get("val_mm_mean") is not None:
+        print(f"last validation error: {last['val_mm_mean']:.3f} +- {last['val_mm_sd']:.3f} mm")
+    if result.test:
+        print(f"test split ({result.test['samples']} samples, best.pt):")
+        print(format_error_table(result.test["errors_mm"]))
+    print(f"metrics: {result.run_dir / 'metrics.json'}, {result.run_dir / 'metrics.csv'}; curve: {result.run_dir / 'loss.png'}")
+    return 0
+
+
+def run_smoke(args) -> int:
+    from ..train import TrainError, smoke
+
+    try:
+        smoke(args.out, steps=args.steps, subjects=args.subjects, device=args.device)
+    except TrainError as exc:
+        print(f"alcpp-data train-smoke: FAILED: {exc}", file=sys.stderr)
+        return 1
+    return 0

@@ -1,0 +1,247 @@
+"""Landmarks for a new scan: CT + vertebra mask + checkpoint -> A-G points in RAS mm per vertebra.
+
+Each requested vertebra is cropped, resampled and windowed by
+:func:`alcpp_data.sample.make_sample` with the dataset configuration stored in
+the checkpoint (margin, shape, window), the very call ``build`` makes, so the
+net sees a new scan exactly as it saw its training crops. The mask is read by
+:func:`alcpp_data.build.load_mask` (float masks rounded, foreign numbering
+translated with ``label_map``). The net's heatmaps are decoded by
+:mod:`alcpp_data.decode` and mapped to RAS mm through each crop's
+``affine_ras``.
+
+:func:`write_prediction` writes ``PRED.mrk.json`` (one Slicer point list,
+labels ``<vertebra>-<letter>``, LPS as Slicer writes) and ``PRED.json`` beside
+it: per vertebra and landmark the RAS position, the sample index and the
+confidence (the heatmap's peak height; about 1 for a confident landmark,
+since the net is trained on peak-1 targets).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from .decode import decode_heatmaps_torch, points_to_ras
+from .landmarks import LETTERS, format_label
+from .vertebrae import VERSE_NAMES, label_of, name_of, sort_key
+
+__all__ = ["PredictError", "VertebraPrediction", "ScanPrediction", "predict_scan", "write_prediction", "sidecar_path"]
+
+#: Labels without A-G landmarks (sacrum, coccyx).
+_NO_LANDMARKS = {26, 27}
+
+
+class PredictError(Exception):
+    """The scan cannot be predicted at all (unreadable files, grids that differ): a one-line reason."""
+
+
+@dataclass(frozen=True)
+class VertebraPrediction:
+    """One vertebra: ``points_ras_mm`` / ``points_ijk`` (7, 3) rows A-G, ``peaks`` (7,), the crop's ``affine_ras``."""
+
+    vertebra: str
+    label: int
+    points_ras_mm: np.ndarray
+    points_ijk: np.ndarray
+    peaks: np.ndarray
+    affine_ras: np.ndarray
+    partial: bool
+
+
+@dataclass
+class ScanPrediction:
+    """All vertebrae of one scan, and one-line notes on what was left out."""
+
+    ct: Path
+    mask: Path
+    checkpoint: Path | None
+    config_hash: str | None
+    vertebrae: list[VertebraPrediction] = field(default_factory=list)
+    problems: list[str] = field(default_factory=list)
+
+    def table(self) -> dict[str, np.ndarray]:
+        """``{vertebra: (7, 3) RAS mm}`` (what :mod:`alcpp_data.planning` takes)."""
+        return {v.vertebra: v.points_ras_mm for v in self.vertebrae}
+
+
+def _resolve_vertebrae(present: dict[int, object], wanted: Sequence[str] | None, mask_path: Path) -> tuple[list[int], list[str]]:
+    problems = []
+    if wanted is None:
+        labels = [l for l in present if l in VERSE_NAMES and l not in _NO_LANDMARKS]
+        return sorted(labels, key=sort_key), problems
+    labels = []
+    have = ", ".join(name_of(l) for l in sorted((l for l in present if l in VERSE_NAMES), key=sort_key)) or "none"
+    for name in wanted:
+        label = label_of(name)
+        if label in _NO_LANDMARKS:
+            problems.append(f"{mask_path}: {name} has no A-G landmarks; skipped")
+        elif label not in present:
+            problems.append(f"{mask_path}: {name} is not in the mask (vertebrae present: {have}); skipped")
+        elif label not in labels:
+            labels.append(label)
+    return labels, problems
+
+
+def predict_scan(
+    checkpoint: str | os.PathLike | tuple[torch.nn.Module, dict],
+    ct_path: str | os.PathLike,
+    mask_path: str | os.PathLike,
+    *,
+    vertebrae: Sequence[str] | None = None,
+    label_map: str = "verse",
+    device: str | torch.device = "auto",
+    batch_size: int = 2,
+    method: str = "logparabola",
+    amp: bool | None = None,
+) -> ScanPrediction:
+    """Predict the landmarks of every requested vertebra of one scan.
+
+    Parameters
+    ----------
+    checkpoint : a checkpoint path, or ``(model, payload)`` as :func:`alcpp_data.train.load_checkpoint` returns
+    ct_path, mask_path : CT (HU) and vertebra mask NIfTI files on one grid
+    vertebrae : names to predict (default: every vertebra in the mask but sacrum and coccyx)
+    label_map : the mask's numbering, ``"verse"`` or ``"totalsegmentator"``
+    device : ``"auto"``, ``"cpu"`` or ``"cuda"``
+    batch_size : crops per forward pass
+    method : decoding method (:data:`alcpp_data.decode.METHODS`)
+
+    Raises
+    ------
+    PredictError when a file is unreadable or the CT and mask grids differ. A
+    requested vertebra that the mask lacks is a problem line; the others go on.
+    """
+    from .build import load_mask
+    from .geometry import grids_match
+    from .io.nifti import ImageReadError, read_image
+    from .sample import label_slices, make_sample
+    from .train import _amp_dtype, _to_input, load_checkpoint, resolve_device
+
+    dev = resolve_device(str(device)) if not isinstance(device, torch.device) else device
+    if isinstance(checkpoint, tuple):
+        model, ckpt = checkpoint
+        ckpt_path = None
+        model = model.to(dev)
+    else:
+        ckpt_path = Path(checkpoint)
+        model, ckpt = load_checkpoint(ckpt_path, dev)
+    model.eval()
+    cfg = ckpt["dataset"]["config"]
+    shape = tuple(int(s) for s in cfg["shape"])
+    ct_path, mask_path = Path(ct_path), Path(mask_path)
+    try:
+        ct_img = read_image(ct_path)
+        mask, mask_aff = load_mask(mask_path, label_map)
+    except ImageReadError as exc:
+        raise PredictError(str(exc)) from None
+    mismatch = grids_match(ct_img.affine_ras, ct_img.shape, mask_aff, mask.shape)
+    if mismatch:  # the same grid in another voxel order (a DICOM CT and a NIfTI mask) is taken as it is
+        from .io.dicom import reorder_onto_grid
+
+        same = reorder_onto_grid(mask, mask_aff, ct_img.affine_ras, ct_img.shape)
+        if same is not None:
+            mask, mask_aff, mismatch = same, ct_img.affine_ras, None
+    if mismatch:
+        raise PredictError(f"{mask_path}: CT and mask grids differ ({mismatch}); CT is {ct_path}")
+    slices = label_slices(mask)
+    labels, problems = _resolve_vertebrae(slices, vertebrae, mask_path)
+    result = ScanPrediction(ct_path, mask_path, ckpt_path, ckpt["dataset"].get("config_hash"), [], problems)
+    foreign = sorted(l for l in slices if l not in VERSE_NAMES)
+    hint = " (labels above 28 look like TotalSegmentator numbering: use --label-map totalsegmentator)" if (
+        label_map == "verse" and any(l > 28 for l in foreign)) else ""
+    if foreign:
+        result.problems.append(f"{mask_path}: labels {', '.join(map(str, foreign))} are not VerSe vertebra labels; ignored{hint}")
+    if vertebrae is None and not labels:
+        found = ", ".join(map(str, sorted(slices))) or "none"
+        result.problems.append(f"{mask_path}: no vertebra labels (VerSe 1-25, 28) in the mask; labels found: {found}")
+    ct = ct_img.array
+    amp_dtype = _amp_dtype(dev, amp)
+    channels_last = bool(ckpt.get("train_config", {}).get("channels_last", True))
+    if channels_last:
+        model = model.to(memory_format=torch.channels_last_3d)
+    for start in range(0, len(labels), max(1, int(batch_size))):
+        chunk = labels[start : start + max(1, int(batch_size))]
+        samples = []
+        for label in chunk:
+            samples.append(
+                make_sample(ct, ct_img.affine_ras, mask, label, margin_mm=float(cfg["margin_mm"]), shape=shape,
+                            window_hu=tuple(cfg["window_hu"]), slices=slices[label])
+            )
+        x = _to_input(torch.from_numpy(np.stack([s.image for s in samples])), dev, channels_last)
+        with torch.no_grad(), torch.autocast(dev.type, dtype=amp_dtype, enabled=amp_dtype is not None):
+            out = model(x)
+        ijk, peaks = decode_heatmaps_torch(out.float(), method)
+        ijk = ijk.cpu().numpy().astype(np.float64)
+        peaks = peaks.cpu().numpy().astype(np.float64)
+        for k, (label, s) in enumerate(zip(chunk, samples)):
+            ras = points_to_ras(ijk[k], s.affine_ras)
+            result.vertebrae.append(VertebraPrediction(name_of(label), int(label), ras, ijk[k], peaks[k], s.affine_ras, s.box.partial))
+            if s.box.partial:
+                result.problems.append(f"{mask_path}: {name_of(label)} touches the scan border (partial); its landmarks may be off")
+    return result
+
+
+def sidecar_path(out_path: str | os.PathLike) -> Path:
+    """``PRED.mrk.json`` -> ``PRED.json`` (the confidence file beside the markups)."""
+    p = Path(out_path)
+    name = p.name
+    for suffix in (".mrk.json", ".json", ".fcsv"):
+        if name.endswith(suffix):
+            name = name[: -len(suffix)]
+            break
+    return p.with_name(name + ".json")
+
+
+def write_prediction(result: ScanPrediction, out_path: str | os.PathLike) -> tuple[Path, Path]:
+    """Write ``out_path`` (``.mrk.json``, LPS, labels ``L3-A``) and its ``.json`` sidecar; returns both paths."""
+    from .io.markups import write_json_atomic, write_points
+
+    out_path = Path(out_path)
+    labels, points, desc = [], [], []
+    for v in result.vertebrae:
+        for i, letter in enumerate(LETTERS):
+            labels.append(format_label(v.vertebra, letter))
+            points.append(v.points_ras_mm[i])
+            desc.append(f"SPU-Net, confidence {v.peaks[i]:.3f}")
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    write_points(out_path, labels, pts, name="SPU-Net landmarks", descriptions=desc)
+    side = sidecar_path(out_path)
+    if side == out_path:
+        side = out_path.with_name(out_path.name + ".confidence.json")
+    doc = {
+        "markups": out_path.name,
+        "ct": str(result.ct),
+        "mask": str(result.mask),
+        "checkpoint": None if result.checkpoint is None else str(result.checkpoint),
+        "dataset_config_hash": result.config_hash,
+        "coordinate_system": "RAS",
+        "units": "mm",
+        "confidence": "peak height of the landmark's heatmap (the net is trained on peak-1 Gaussians: ~1 is confident)",
+        "vertebrae": [
+            {
+                "vertebra": v.vertebra,
+                "label": v.label,
+                "partial": v.partial,
+                "sample_affine_ras": [[round(float(a), 6) for a in row] for row in v.affine_ras],
+                "landmarks": [
+                    {
+                        "label": format_label(v.vertebra, letter),
+                        "letter": letter,
+                        "position_ras_mm": [round(float(c), 4) for c in v.points_ras_mm[i]],
+                        "sample_ijk": [round(float(c), 4) for c in v.points_ijk[i]],
+                        "confidence": round(float(v.peaks[i]), 5) if np.isfinite(v.peaks[i]) else None,
+                    }
+                    for i, letter in enumerate(LETTERS)
+                ],
+            }
+            for v in result.vertebrae
+        ],
+        "problems": list(result.problems),
+    }
+    write_json_atomic(side, doc)
+    return out_path, side
