@@ -41,7 +41,7 @@ from . import __version__
 from .geometry import grids_match, reorder_onto_grid
 from .heatmaps import NORMALIZATIONS, gaussian_heatmaps
 from .io.markups import MarkupsError, read_points, write_json_atomic
-from .io.nifti import ImageReadError, read_image
+from .io.nifti import Image, ImageReadError, read_image
 from .io.verse import CentroidError, Discovery, ScanRecord, find_scans, read_centroids
 from .landmarks import LETTERS, landmark_table
 from .sample import SAMPLE_AXCODES, SAMPLE_SHAPE, WINDOW_HU, label_slices, make_sample, map_points, points_inside
@@ -67,6 +67,9 @@ __all__ = [
     "finalize",
     "merge_parts",
     "load_mask",
+    "load_scan",
+    "ScanError",
+    "foreign_labels_note",
 ]
 
 STATE_DIR = ".build"
@@ -199,6 +202,52 @@ def load_mask(path: Path, label_map: str) -> tuple[np.ndarray, np.ndarray]:
     return relabel(m, label_map), img.affine_ras
 
 
+class ScanError(Exception):
+    """A CT / mask pair that cannot be used: ``file`` is the culprit, ``reason`` one line."""
+
+    def __init__(self, file: Path, reason: str):
+        self.file, self.reason = Path(file), reason
+        super().__init__(f"{file}: {reason}")
+
+
+def load_scan(ct_path: Path, mask_path: Path, label_map: str) -> tuple[Image, np.ndarray]:
+    """Read a CT and its vertebra mask onto one voxel grid: ``(ct Image, uint8/uint16 VerSe-label mask)``.
+
+    The mask must hold the CT's voxels, possibly in another axis order (a DICOM CT beside a NIfTI mask
+    made by another tool), which is undone exactly. ``build`` and ``predict`` both read scans here.
+
+    Raises
+    ------
+    ScanError naming the unreadable file, or the mask when the grids differ.
+    """
+    try:
+        ct_img = read_image(ct_path)
+    except ImageReadError as exc:
+        raise ScanError(ct_path, str(exc).split(": ", 1)[-1]) from None
+    try:
+        mask, mask_aff = load_mask(mask_path, label_map)
+    except ImageReadError as exc:
+        raise ScanError(mask_path, str(exc).split(": ", 1)[-1]) from None
+    mismatch = grids_match(ct_img.affine_ras, ct_img.shape, mask_aff, mask.shape)
+    if mismatch:
+        same = reorder_onto_grid(mask, mask_aff, ct_img.affine_ras, ct_img.shape)
+        if same is None:
+            raise ScanError(mask_path, f"CT and mask grids differ ({mismatch}); CT is {ct_path}")
+        mask = same
+    return ct_img, mask
+
+
+def foreign_labels_note(mask_path: Path, slices: dict, label_map: str) -> str | None:
+    """A one-line note for mask labels that are not VerSe vertebrae (ignored), with a numbering hint."""
+    foreign = sorted(l for l in slices if l not in VERSE_NAMES)
+    if not foreign:
+        return None
+    hint = ""
+    if label_map == "verse" and any(29 <= l <= 50 for l in foreign):
+        hint = " (labels 26-50 look like TotalSegmentator numbering: use --label-map totalsegmentator)"
+    return f"{mask_path}: labels {', '.join(map(str, foreign))} are not VerSe vertebra labels (1-28); ignored{hint}"
+
+
 def _fingerprint(paths: Iterable[Path | None]) -> dict:
     out = {}
     for p in paths:
@@ -267,32 +316,16 @@ def process_scan(rec: ScanRecord, cfg: BuildConfig, src_root: Path, out_root: Pa
         skipped.append(_skip(rec, None, rec.ct, "no vertebra mask found beside this CT (expected ..._seg-vert_msk.nii.gz)"))
         return record
     try:
-        ct_img = read_image(rec.ct)
-    except ImageReadError as exc:
-        skipped.append(_skip(rec, None, rec.ct, str(exc).split(": ", 1)[-1]))
-        return record
-    try:
-        mask, mask_aff = load_mask(rec.mask, cfg.label_map)
-    except ImageReadError as exc:
-        skipped.append(_skip(rec, None, rec.mask, str(exc).split(": ", 1)[-1]))
-        return record
-    mismatch = grids_match(ct_img.affine_ras, ct_img.shape, mask_aff, mask.shape)
-    if mismatch:  # the same grid in another voxel order (a DICOM CT and a NIfTI mask) is taken as it is
-        same = reorder_onto_grid(mask, mask_aff, ct_img.affine_ras, ct_img.shape)
-        if same is not None:
-            mask, mask_aff, mismatch = same, ct_img.affine_ras, None
-    if mismatch:
-        skipped.append(_skip(rec, None, rec.mask, f"CT and mask grids differ ({mismatch}); CT is {rec.ct}"))
+        ct_img, mask = load_scan(rec.ct, rec.mask, cfg.label_map)
+    except ScanError as exc:
+        skipped.append(_skip(rec, None, exc.file, exc.reason))
         return record
     affine = ct_img.affine_ras
     ct = ct_img.array
     slices = label_slices(mask)
-    foreign = sorted(l for l in slices if l not in VERSE_NAMES)
-    if foreign:
-        hint = ""
-        if cfg.label_map == "verse" and any(29 <= l <= 50 for l in foreign):
-            hint = " (labels 26-50 look like TotalSegmentator numbering: use --label-map totalsegmentator)"
-        notes.append(f"{rec.mask}: labels {', '.join(map(str, foreign))} are not VerSe vertebra labels (1-28); ignored{hint}")
+    note = foreign_labels_note(rec.mask, slices, cfg.label_map)
+    if note:
+        notes.append(note)
     present = {name_of(l): l for l in slices if l in VERSE_NAMES}
 
     # Landmarks and their checks.

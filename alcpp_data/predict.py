@@ -116,9 +116,7 @@ def predict_scan(
     PredictError when a file is unreadable or the CT and mask grids differ. A
     requested vertebra that the mask lacks is a problem line; the others go on.
     """
-    from .build import load_mask
-    from .geometry import grids_match
-    from .io.nifti import ImageReadError, read_image
+    from .build import ScanError, foreign_labels_note, load_scan
     from .sample import label_slices, make_sample
     from .train import _amp_dtype, _to_input, load_checkpoint, resolve_device
 
@@ -135,27 +133,15 @@ def predict_scan(
     shape = tuple(int(s) for s in cfg["shape"])
     ct_path, mask_path = Path(ct_path), Path(mask_path)
     try:
-        ct_img = read_image(ct_path)
-        mask, mask_aff = load_mask(mask_path, label_map)
-    except ImageReadError as exc:
+        ct_img, mask = load_scan(ct_path, mask_path, label_map)  # exactly as build reads a scan
+    except ScanError as exc:
         raise PredictError(str(exc)) from None
-    mismatch = grids_match(ct_img.affine_ras, ct_img.shape, mask_aff, mask.shape)
-    if mismatch:  # the same grid in another voxel order (a DICOM CT and a NIfTI mask) is taken as it is
-        from .io.dicom import reorder_onto_grid
-
-        same = reorder_onto_grid(mask, mask_aff, ct_img.affine_ras, ct_img.shape)
-        if same is not None:
-            mask, mask_aff, mismatch = same, ct_img.affine_ras, None
-    if mismatch:
-        raise PredictError(f"{mask_path}: CT and mask grids differ ({mismatch}); CT is {ct_path}")
     slices = label_slices(mask)
     labels, problems = _resolve_vertebrae(slices, vertebrae, mask_path)
     result = ScanPrediction(ct_path, mask_path, ckpt_path, ckpt["dataset"].get("config_hash"), [], problems)
-    foreign = sorted(l for l in slices if l not in VERSE_NAMES)
-    hint = " (labels above 28 look like TotalSegmentator numbering: use --label-map totalsegmentator)" if (
-        label_map == "verse" and any(l > 28 for l in foreign)) else ""
-    if foreign:
-        result.problems.append(f"{mask_path}: labels {', '.join(map(str, foreign))} are not VerSe vertebra labels; ignored{hint}")
+    note = foreign_labels_note(mask_path, slices, label_map)
+    if note:
+        result.problems.append(note)
     if vertebrae is None and not labels:
         found = ", ".join(map(str, sorted(slices))) or "none"
         result.problems.append(f"{mask_path}: no vertebra labels (VerSe 1-25, 28) in the mask; labels found: {found}")

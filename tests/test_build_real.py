@@ -8,7 +8,6 @@ in each crop lies where the vertebra's mask says, and the crop holds the whole v
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from alcpp_data import ShardDataset
 from alcpp_data.build import BuildConfig, build_dataset

@@ -7,7 +7,6 @@ import pytest
 
 from alcpp_data import ShardDataset, ShardSampler
 from alcpp_data.build import BuildConfig, build_dataset
-from alcpp_data.shards import read_index
 from tests.test_build_bad_inputs import good_scan, put
 
 
@@ -60,7 +59,7 @@ def test_image_values_match_the_index_geometry(unlabelled):
 
 
 def test_dataloader_with_workers_reads_every_sample_once(unlabelled):
-    torch = pytest.importorskip("torch")
+    pytest.importorskip("torch")
     from torch.utils.data import DataLoader
 
     ds = ShardDataset(unlabelled, heatmaps=False)

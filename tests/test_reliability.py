@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from alcpp_data.build import BuildConfig, BuildError, assign_split, build_dataset, merge_parts
-from alcpp_data.shards import read_index, read_manifest, verify_dataset
+from alcpp_data.shards import read_index, verify_dataset
 from tests.test_build_bad_inputs import good_scan, put
 
 CFG = BuildConfig(allow_unlabelled=True)
@@ -78,9 +78,7 @@ def test_killed_builds_resume_to_identical_bytes(cohort, clean, tmp_path):
     cmd = [sys.executable, "-m", "alcpp_data.cli", "build", str(cohort), str(out), "--allow-unlabelled", "--jobs", "2",
            "--quiet"]
     rng = np.random.default_rng(0)
-    t0 = time.perf_counter()
     subprocess.run(cmd + ["--help"], capture_output=True)  # warm imports
-    full = None
     kills = 0
     for delay in rng.uniform(0.5, 3.0, size=5):
         proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)

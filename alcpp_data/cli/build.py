@@ -18,6 +18,16 @@ def _fractions(value: str) -> tuple[float, float, float]:
     return parts  # type: ignore[return-value]
 
 
+def _shape(value: str) -> tuple[int, int, int]:
+    try:
+        shape = tuple(int(v) for v in value.lower().replace("x", ",").split(","))
+    except ValueError:
+        raise UsageError(f"--shape {value!r}: expected three sizes like 72,128,128") from None
+    if len(shape) != 3 or min(shape) < 2:
+        raise UsageError(f"--shape {value!r}: expected three sizes >= 2 like 72,128,128")
+    return shape  # type: ignore[return-value]
+
+
 def _part(value: str | None) -> tuple[int, int] | None:
     if value is None:
         return None
@@ -39,6 +49,8 @@ def register(sub) -> None:
     p.add_argument("src", help="VerSe tree, flat folder or scan-table CSV")
     p.add_argument("out", help="dataset folder to write (resumed when it holds the same configuration)")
     p.add_argument("--jobs", type=int, default=1, help="worker processes (default 1)")
+    p.add_argument("--shape", default="72,128,128",
+                   help="sample shape along S, P, L (default 72,128,128 as in the paper; smaller for quick experiments)")
     p.add_argument("--sigma", type=float, default=2.0, help="heatmap sigma in output voxels (default 2.0)")
     p.add_argument("--margin-mm", type=float, default=4.0, help="box margin around the vertebra mask (default 4 mm)")
     p.add_argument("--heatmap-norm", choices=["density", "peak"], default="density",
@@ -63,6 +75,7 @@ def run(args) -> int:
 
     try:
         cfg = BuildConfig(
+            shape=_shape(args.shape),
             margin_mm=args.margin_mm,
             sigma=args.sigma,
             heatmap_norm=args.heatmap_norm,
