@@ -193,12 +193,13 @@ def load_mask(path: Path, label_map: str) -> tuple[np.ndarray, np.ndarray]:
         m = r
     if m.dtype.kind not in "iuf":
         raise ImageReadError(f"{path}: mask dtype {m.dtype} is not numeric")
-    if float(m.min(initial=0)) < 0:
-        raise ImageReadError(f"{path}: mask has negative labels (min {m.min()})")
-    top = int(m.max(initial=0))
-    if top > 65535:
-        raise ImageReadError(f"{path}: mask label {top} is out of range")
-    m = m.astype(np.uint16 if top > 255 else np.uint8, copy=False)
+    if m.dtype not in (np.uint8, np.uint16):  # the common label dtypes need no range pass over the volume
+        lo, top = (float(m.min(initial=0)), float(m.max(initial=0)))
+        if lo < 0:
+            raise ImageReadError(f"{path}: mask has negative labels (min {lo:g})")
+        if top > 65535:
+            raise ImageReadError(f"{path}: mask label {top:g} is out of range")
+        m = m.astype(np.uint16 if top > 255 else np.uint8, copy=False)
     return relabel(m, label_map), img.affine_ras
 
 

@@ -215,6 +215,11 @@ def resample(
     the space beyond, values blend linearly towards ``cval``.
     """
     shape_out = tuple(int(s) for s in shape_out)
+    if src.flags.f_contiguous and not src.flags.c_contiguous:
+        # NIfTI arrays are Fortran-ordered: work on the C-ordered transposed view (axes reversed)
+        # so that block copies and 1D passes walk memory in order.
+        src = src.T
+        affine_src_ras = np.asarray(affine_src_ras, dtype=np.float64)[:, [2, 1, 0, 3]]
     m = index_map(affine_src_ras, affine_out_ras)
     lin, off = m[:3, :3], m[:3, 3]
     corners = np.array(list(product(*[(0.0, s - 1.0) for s in shape_out])))

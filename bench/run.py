@@ -84,10 +84,15 @@ def case_heatmaps(quick: bool) -> list[dict]:
     pts = rng.uniform([8, 15, 15], [64, 113, 113], size=(7, 3))  # sub-voxel positions
     grid = np.indices(shape, dtype=np.float64)
     out = []
+    buf = np.zeros((7, *shape), dtype=np.float32)
     for sigma in (2.0, 3.0):
-        ours_t = timeit(lambda: gaussian_heatmaps(pts, shape, sigma, "peak"), 5 if quick else 20)
         gen = GenerateHeatmap(sigma=sigma, spatial_shape=shape)
         peer_t = timeit(lambda: gen(pts), 1 if quick else 3)
+        # A fresh 33 MB array per call costs what the allocator and the kernel make it cost (on these VMs
+        # 2-10 ms depending on whether pages come back from the heap or as new transparent huge pages);
+        # rendering into a reused buffer shows the rendering itself. Both are reported.
+        ours_t = timeit(lambda: gaussian_heatmaps(pts, shape, sigma, "peak"), 5 if quick else 30)
+        into_t = timeit(lambda: gaussian_heatmaps(pts, shape, sigma, "peak", out=buf), 5 if quick else 30)
         ours = gaussian_heatmaps(pts, shape, sigma, "peak").astype(np.float64)
         dens = gaussian_heatmaps(pts, shape, sigma, "density").astype(np.float64)
         monai = np.asarray(gen(pts), dtype=np.float64)
@@ -112,6 +117,8 @@ def case_heatmaps(quick: bool) -> list[dict]:
                 monai_max_abs_err_vs_eq3=monai_err,
                 monai_peak_offset_voxels_mean=float(np.mean(offsets)),
                 monai_peak_offset_voxels_max=float(np.max(offsets)),
+                ours_into_reused_buffer_ms=1e3 * into_t["median_s"],
+                ratio_peer_over_ours_reused_buffer=peer_t["median_s"] / into_t["median_s"],
             )
         )
     return out
@@ -274,6 +281,13 @@ def realistic_cohort(root: Path, n: int = 3) -> Path:
     return root
 
 
+def _read_pair(paths) -> None:
+    from alcpp_data.io.nifti import read_image
+
+    read_image(paths[0])
+    read_image(paths[1])
+
+
 def case_build(quick: bool) -> list[dict]:
     """Whole build per scan vs the decode floor (read CT + mask only), at --jobs 1 and 2."""
     from alcpp_data.build import BuildConfig, build_dataset
@@ -291,6 +305,15 @@ def case_build(quick: bool) -> list[dict]:
 
     reps = 1 if quick else 3
     floor_t = timeit(floor, reps)
+
+    def floor_parallel():
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(2, mp_context=mp.get_context("fork")) as pool:
+            list(pool.map(_read_pair, [(str(r.ct), str(r.mask)) for r in scans]))
+
+    floor2_t = timeit(floor_parallel, reps)
     out = []
     times = {}
     for jobs in (1, 2):
@@ -308,6 +331,7 @@ def case_build(quick: bool) -> list[dict]:
                    ct_bytes=int(np.mean([r.ct.stat().st_size for r in scans]))))
     out.append(row("build per scan, --jobs 2 (wall clock / scans)", per_scan[2], per_scan[1], "the same build at --jobs 1",
                    scans=n, speedup_jobs2_over_jobs1=times[1]["median_s"] / times[2]["median_s"],
+                   decode_floor_speedup_2_processes=floor_t["median_s"] / floor2_t["median_s"],
                    shards_written=samples))
     return out
 

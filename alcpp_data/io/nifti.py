@@ -1,10 +1,11 @@
 """NIfTI reading and writing: nibabel's header logic, a faster inflater, atomic writes.
 
 nibabel parses the header and decides the data offset, dtype, byte order,
-array order and scaling; only the voxel bytes are read here, by inflating the
-whole gzip stream at once with ISA-L (python-isal) when it is installed.
-That is about twice as fast as the zlib stream nibabel reads through
-(REFERENCE.md section 6: 0.37 s vs 0.68 s for an 85 MB scan); no library
+array order and scaling; only the voxel bytes are read here, inflated with
+ISA-L (python-isal, when installed) straight into the array's memory. That is
+about twice as fast as the zlib stream nibabel reads through (REFERENCE.md
+section 6: 0.37 s vs 0.68 s for an 85 MB scan) and needs no second copy of
+the data; no library
 offers "nibabel header + fast inflate", hence this small module. Values are
 identical to ``nibabel.load(path).get_fdata()`` (the array keeps its stored
 integer dtype when there is no scaling, which represents the same numbers).
@@ -51,12 +52,6 @@ class Image:
     @property
     def shape(self) -> tuple[int, int, int]:
         return tuple(self.array.shape[:3])  # type: ignore[return-value]
-
-
-def _inflate(raw: bytes) -> bytes:
-    if _igzip is not None:
-        return _igzip.decompress(raw)
-    return gzip.decompress(raw)
 
 
 def read_header(path: str | os.PathLike) -> nib.Nifti1Image:
@@ -129,25 +124,32 @@ def read_image(path: str | os.PathLike, *, fast: bool = True) -> Image:
 
 
 def _read_fast(path: Path, proxy) -> np.ndarray:
-    raw = path.read_bytes()
-    data = _inflate(raw)
+    """Inflate the voxel bytes straight into the array's memory (no intermediate copy of the stream)."""
     dtype = np.dtype(proxy.dtype)
     count = int(np.prod(proxy.shape))
-    need = proxy.offset + count * dtype.itemsize
-    if len(data) < need:
+    arr = np.empty(count, dtype=dtype)
+    buf = memoryview(arr).cast("B")
+    opener = _igzip.open if _igzip is not None else gzip.open
+    with opener(path, "rb") as fh:
+        skipped = len(fh.read(proxy.offset))
+        got = 0
+        while got < len(buf):
+            n = fh.readinto(buf[got:])
+            if not n:
+                break
+            got += n
+    if skipped < proxy.offset or got < len(buf):
         raise ImageReadError(
             f"{path}: truncated: header promises {count * dtype.itemsize} bytes of voxel data "
-            f"after offset {proxy.offset}, file holds {max(0, len(data) - proxy.offset)}"
+            f"after offset {proxy.offset}, file holds {got}"
         )
-    arr = np.frombuffer(data, dtype=dtype, count=count, offset=proxy.offset).reshape(proxy.shape, order=proxy.order)
+    arr = arr.reshape(proxy.shape, order=proxy.order)
     if not dtype.isnative:
         arr = arr.astype(dtype.newbyteorder("="))
     slope, inter = float(proxy.slope), float(proxy.inter)
     if slope != 1.0 or inter != 0.0:
         # nibabel's rule: scaled data come back as floating point.
         arr = arr.astype(np.float64) * slope + inter
-    elif not arr.flags.writeable:
-        arr = arr.copy(order="K")
     return arr
 
 
