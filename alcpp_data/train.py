@@ -195,6 +195,35 @@ def resolve_device(name: str = "auto") -> torch.device:
     return torch.device(name)
 
 
+def _distributed(device_name: str) -> tuple[int, int, torch.device | None]:
+    """(rank, world size, device) for a ``torchrun`` job; (0, 1, None) for a single process.
+
+    Under ``torchrun`` (``WORLD_SIZE`` > 1 in the environment) the process group is
+    initialised here: NCCL with one GPU per process (``LOCAL_RANK``) when CUDA is
+    used, else gloo on the CPU.
+    """
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return 0, 1, None
+    import torch.distributed as dist
+
+    local = int(os.environ.get("LOCAL_RANK", "0"))
+    device = resolve_device(device_name)
+    if device.type == "cuda":
+        device = torch.device("cuda", local)
+        torch.cuda.set_device(device)
+    if not dist.is_initialized():
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    return dist.get_rank(), dist.get_world_size(), device
+
+
+def _barrier(world: int) -> None:
+    if world > 1:
+        import torch.distributed as dist
+
+        dist.barrier()
+
+
 def _amp_dtype(device: torch.device, amp: bool | None):
     """The autocast dtype, or None for full precision."""
     on = (device.type == "cuda") if amp is None else bool(amp)
@@ -267,17 +296,27 @@ def error_table(errors_mm: np.ndarray) -> dict:
     return out
 
 
-def _loader(dataset, batch_size: int, workers: int, *, shuffle: bool, seed: int = 0, epoch: int = 0, device=None):
+def _loader(dataset, batch_size: int, workers: int, *, shuffle: bool, seed: int = 0, epoch: int = 0, device=None,
+            rank: int = 0, world: int = 1):
     from torch.utils.data import DataLoader
 
-    gen = None
-    if shuffle:
+    gen, sampler = None, None
+    if world > 1:
+        from .dataset import ShardSampler
+
+        # Each rank its own slice of one seeded per-epoch permutation; padded so every rank takes
+        # the same number of steps (DDP all-reduces every step).
+        sampler = ShardSampler(dataset, shuffle=shuffle, seed=seed, rank=rank, world_size=world, pad=True)
+        sampler.set_epoch(epoch)
+        shuffle = False
+    elif shuffle:
         gen = torch.Generator()
         gen.manual_seed(int(seed) * 100003 + int(epoch))
     return DataLoader(
         dataset,
         batch_size=batch_size,
         shuffle=shuffle,
+        sampler=sampler,
         generator=gen,
         num_workers=workers,
         pin_memory=device is not None and device.type == "cuda",
@@ -559,6 +598,10 @@ def train(
     TrainError for unusable input (no training samples, a refused resume, no CUDA).
     """
     log = log or (lambda m: print(m, file=sys.stderr))
+    rank, world, dist_device = _distributed(cfg.device)
+    main = rank == 0
+    if not main:  # one voice in a torchrun job: rank 0 logs, validates and writes the run files
+        log = lambda m: None  # noqa: E731
     root = Path(dataset)
     run = Path(run_dir)
     if not (root / "manifest.json").is_file():
@@ -578,7 +621,7 @@ def train(
     train_set, val_set, test_set = _Labelled(train_ds), _Labelled(val_ds), _Labelled(test_ds)
     if len(train_set) == 0:
         raise TrainError(f"{root}: the train split holds no labelled samples")
-    device = resolve_device(cfg.device)
+    device = dist_device or resolve_device(cfg.device)
     amp_dtype = _amp_dtype(device, cfg.amp)
     notes: list[str] = []
     if len(val_set) == 0:
@@ -597,6 +640,7 @@ def train(
     else:
         if (run / "last.pt").exists():
             raise TrainError(f"{run}: holds a run already (last.pt); use --resume to continue it or another --out")
+        _barrier(world)  # every rank has looked before rank 0 writes the first checkpoint
         model_cfg = {"in_channels": 1, "num_landmarks": len(LETTERS), "width": cfg.width, "head_channels": cfg.head_channels}
     run.mkdir(parents=True, exist_ok=True)
 
@@ -605,6 +649,11 @@ def train(
     model_cfg = model.config.to_dict()  # defaults resolved (head_channels), so the checkpoint rebuilds this net
     if cfg.channels_last:
         model = model.to(memory_format=torch.channels_last_3d)
+    net = model
+    if world > 1:
+        from torch.nn.parallel import DistributedDataParallel
+
+        net = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     sched = torch.optim.lr_scheduler.StepLR(opt, step_size=cfg.lr_step, gamma=cfg.lr_gamma)
     scaler = torch.amp.GradScaler(device.type, enabled=amp_dtype == torch.float16)
@@ -656,18 +705,20 @@ def train(
         }
 
     ebs = cfg.eval_batch_size or cfg.batch_size
-    per_epoch = math.ceil(len(train_set) / cfg.batch_size)
+    per_epoch = math.ceil(math.ceil(len(train_set) / world) / cfg.batch_size)
     log(f"training SPU-Net width {model_cfg['width']} on {len(train_set)} samples {shape} ({per_epoch} steps/epoch), "
         f"val {len(val_set)}, test {len(test_set)}; device {device}"
         f"{', amp ' + str(amp_dtype).replace('torch.', '') if amp_dtype else ''}"
-        f"{', channels-last' if cfg.channels_last else ''}")
+        f"{', channels-last' if cfg.channels_last else ''}"
+        f"{f', {world} processes (DDP)' if world > 1 else ''}")
     stop = False
     last_plot = -math.inf
     model.train()
     for epoch in range(start_epoch, cfg.epochs):
-        loader = _loader(train_set, cfg.batch_size, cfg.workers, shuffle=True, seed=cfg.seed, epoch=epoch, device=device)
+        loader = _loader(train_set, cfg.batch_size, cfg.workers, shuffle=True, seed=cfg.seed, epoch=epoch, device=device,
+                         rank=rank, world=world)
         bar = None
-        if cfg.progress:
+        if cfg.progress and main:
             from tqdm import tqdm
 
             bar = tqdm(total=per_epoch, desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="step", file=sys.stderr, leave=False)
@@ -678,7 +729,7 @@ def train(
             pts = batch["landmarks_ijk"].to(device, non_blocking=True)
             valid = torch.isfinite(pts).all(dim=-1)
             with torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype is not None):
-                out = model(x)
+                out = net(x)
             target = render_targets(pts, out.shape[2:], sigma)
             loss = masked_mse(out, target, valid)
             opt.zero_grad(set_to_none=True)
@@ -690,7 +741,7 @@ def train(
                 raise TrainError(f"{run}: the loss became {lv} at step {step + 1}; lower --lr or turn off --amp")
             step += 1
             n_steps += 1
-            seen += int(x.shape[0])
+            seen += int(x.shape[0]) * world
             lsum += lv
             steps_log.append((step, epoch + 1, lv))
             ema = lv if ema is None else 0.9 * ema + 0.1 * lv
@@ -707,6 +758,11 @@ def train(
             bar.close()
         lr_now = opt.param_groups[0]["lr"]
         sched.step()
+        if not main:  # the other ranks wait while rank 0 validates and writes; then all go on
+            _barrier(world)
+            if stop:
+                break
+            continue
         val = None
         if len(val_set):
             val = evaluate_model(model, val_set, sigma=sigma, device=device, batch_size=ebs, workers=cfg.workers,
@@ -733,9 +789,13 @@ def train(
         if val is not None and row["val_mm_mean"] is not None:
             msg += f"; val loss {row['val_loss']:.4g}, error {row['val_mm_mean']:.3f} +- {row['val_mm_sd']:.3f} mm"
         log(msg + (" (best)" if improved else ""))
+        _barrier(world)
         if stop:
             log(f"stopped at --max-steps {cfg.max_steps}")
             break
+
+    if not main:
+        return TrainResult(run, run / "best.pt", run / "last.pt", epochs, step, None, None, notes)
 
     test = None
     if len(test_set) and (run / "best.pt").is_file():
