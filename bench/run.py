@@ -63,6 +63,25 @@ def timeit(fn, repeats: int, warmup: int = 1) -> dict:
     return {"median_s": statistics.median(ts), "min_s": min(ts), "max_s": max(ts), "repeats": repeats}
 
 
+def timeset(fns: dict, repeats: int, warmup: int = 1) -> dict:
+    """Time several functions with their repeats interleaved (a, b, c, a, b, c, ...).
+
+    On shared machines the speed drifts between seconds; interleaving exposes every
+    contender to the same drift, so ratios within one run stay meaningful.
+    """
+    for _ in range(warmup):
+        for fn in fns.values():
+            fn()
+    ts = {k: [] for k in fns}
+    for _ in range(repeats):
+        for k, fn in fns.items():
+            t = time.perf_counter()
+            fn()
+            ts[k].append(time.perf_counter() - t)
+    return {k: {"median_s": statistics.median(v), "min_s": min(v), "max_s": max(v), "repeats": repeats}
+            for k, v in ts.items()}
+
+
 def row(case: str, ours: dict, peer: dict | None, peer_name: str, **extra) -> dict:
     out = {"case": case, "ours": ours, "peer_name": peer_name, "peer": peer}
     if peer is not None:
@@ -87,12 +106,16 @@ def case_heatmaps(quick: bool) -> list[dict]:
     buf = np.zeros((7, *shape), dtype=np.float32)
     for sigma in (2.0, 3.0):
         gen = GenerateHeatmap(sigma=sigma, spatial_shape=shape)
-        peer_t = timeit(lambda: gen(pts), 1 if quick else 3)
-        # A fresh 33 MB array per call costs what the allocator and the kernel make it cost (on these VMs
-        # 2-10 ms depending on whether pages come back from the heap or as new transparent huge pages);
-        # rendering into a reused buffer shows the rendering itself. Both are reported.
-        ours_t = timeit(lambda: gaussian_heatmaps(pts, shape, sigma, "peak"), 5 if quick else 30)
-        into_t = timeit(lambda: gaussian_heatmaps(pts, shape, sigma, "peak", out=buf), 5 if quick else 30)
+        # Not interleaved: MONAI's call takes over a second and leaves the memory of the next call cold
+        # (this kernel reclaims pages idle for that long), which is not how a loader calls the renderer.
+        # A fresh 33 MB array per call costs what the allocator makes it cost; rendering into a reused
+        # buffer shows the rendering itself. Both are reported.
+        peer_t = timeit(lambda: gen(pts), 2 if quick else 3)
+        t = timeset({
+            "ours": lambda: gaussian_heatmaps(pts, shape, sigma, "peak"),
+            "into": lambda: gaussian_heatmaps(pts, shape, sigma, "peak", out=buf),
+        }, 5 if quick else 30)
+        ours_t, into_t = t["ours"], t["into"]
         ours = gaussian_heatmaps(pts, shape, sigma, "peak").astype(np.float64)
         dens = gaussian_heatmaps(pts, shape, sigma, "density").astype(np.float64)
         monai = np.asarray(gen(pts), dtype=np.float64)
@@ -159,9 +182,9 @@ def case_loading(quick: bool) -> list[dict]:
     ct, mask = WORK / "scan_ct.nii.gz", WORK / "scan_msk.nii.gz"
     realistic_scan(ct, mask)
     reps = 3 if quick else 5
-    ours = timeit(lambda: read_image(ct).array, reps)
-    fdata = timeit(lambda: nib.load(str(ct)).get_fdata(), reps)
-    dataobj = timeit(lambda: np.asanyarray(nib.load(str(ct)).dataobj), reps)
+    t = timeset({"ours": lambda: read_image(ct).array, "fdata": lambda: nib.load(str(ct)).get_fdata(),
+                 "dataobj": lambda: np.asanyarray(nib.load(str(ct)).dataobj)}, reps)
+    ours, fdata, dataobj = t["ours"], t["fdata"], t["dataobj"]
     a = read_image(ct).array
     identical = bool(np.array_equal(a, nib.load(str(ct)).get_fdata()))
     size = ct.stat().st_size
@@ -206,8 +229,8 @@ def case_preprocess(quick: bool) -> list[dict]:
             crop = SpatialCrop(roi_start=[x.start for x in s], roi_end=[x.stop for x in s])(o)
             resize(scale(crop))
 
-    ours_t = timeit(ours_all, reps)
-    peer_t = timeit(monai_all, reps)
+    t = timeset({"ours": ours_all, "peer": monai_all}, reps)
+    ours_t, peer_t = t["ours"], t["peer"]
     # Same outputs? Compare one vertebra (order: resample, then window, as ours does).
     lab = labels[8]
     s = make_sample(ct.array, ct.affine_ras, mask, lab, margin_mm=0.0, slices=slices[lab])
@@ -288,6 +311,43 @@ def _read_pair(paths) -> None:
     read_image(paths[1])
 
 
+def _build_breakdown(src: Path, scans) -> dict:
+    """Where one build's time goes (ms per scan), by wrapping the steps process_scan calls."""
+    import functools
+
+    import alcpp_data.build as B
+
+    steps = {"read_ct_and_mask": "load_scan", "label_boxes": "label_slices", "label_checks": "_check_landmarks",
+             "crop_resample_window": "make_sample", "quantize": "quantize", "write_shard_fsync_sha256": "write_npy_atomic"}
+    acc = {k: 0.0 for k in steps}
+    saved = {name: getattr(B, name) for name in steps.values()}
+
+    def wrap(key, fn):
+        @functools.wraps(fn)
+        def inner(*a, **k):
+            t = time.perf_counter()
+            try:
+                return fn(*a, **k)
+            finally:
+                acc[key] += time.perf_counter() - t
+        return inner
+
+    for key, name in steps.items():
+        setattr(B, name, wrap(key, saved[name]))
+    try:
+        t0 = time.perf_counter()
+        for r in scans:
+            B.process_scan(r, B.BuildConfig(), src.resolve(), WORK / "ds_breakdown")
+        total = time.perf_counter() - t0
+    finally:
+        for name, fn in saved.items():
+            setattr(B, name, fn)
+    out = {k: 1e3 * v / len(scans) for k, v in acc.items()}
+    out["other"] = 1e3 * total / len(scans) - sum(out.values())
+    out["total"] = 1e3 * total / len(scans)
+    return out
+
+
 def case_build(quick: bool) -> list[dict]:
     """Whole build per scan vs the decode floor (read CT + mask only), at --jobs 1 and 2."""
     from alcpp_data.build import BuildConfig, build_dataset
@@ -303,8 +363,7 @@ def case_build(quick: bool) -> list[dict]:
             read_image(r.ct)
             read_image(r.mask)
 
-    reps = 1 if quick else 3
-    floor_t = timeit(floor, reps)
+    reps = 1 if quick else 5
 
     def floor_parallel():
         import multiprocessing as mp
@@ -313,21 +372,25 @@ def case_build(quick: bool) -> list[dict]:
         with ProcessPoolExecutor(2, mp_context=mp.get_context("fork")) as pool:
             list(pool.map(_read_pair, [(str(r.ct), str(r.mask)) for r in scans]))
 
-    floor2_t = timeit(floor_parallel, reps)
-    out = []
-    times = {}
-    for jobs in (1, 2):
+    def build(jobs):
         def run():
             target = WORK / f"ds_jobs{jobs}"
             shutil.rmtree(target, ignore_errors=True)
             build_dataset(src, target, BuildConfig(), jobs=jobs, progress=False, log=lambda m: None)
-        times[jobs] = timeit(run, reps, warmup=0)
+        return run
+
+    t = timeset({"floor": floor, "floor2": floor_parallel, 1: build(1), 2: build(2)}, reps, warmup=0)
+    breakdown = _build_breakdown(src, scans)
+    floor_t, floor2_t = t["floor"], t["floor2"]
+    out = []
+    times = {1: t[1], 2: t[2]}
     n = len(scans)
     per_scan = {k: {kk: (vv / n if kk.endswith("_s") else vv) for kk, vv in v.items()} for k, v in times.items()}
     floor_scan = {kk: (vv / n if kk.endswith("_s") else vv) for kk, vv in floor_t.items()}
     samples = sum(1 for _ in (WORK / "ds_jobs1" / "shards").iterdir())
     out.append(row("build per scan, --jobs 1 (vs decode floor)", per_scan[1], floor_scan, "decode floor: read CT + mask",
                    scans=n, ratio_build_over_floor=per_scan[1]["median_s"] / floor_scan["median_s"],
+                   **{f"ms_per_scan_{k}": v for k, v in breakdown.items()},
                    ct_bytes=int(np.mean([r.ct.stat().st_size for r in scans]))))
     out.append(row("build per scan, --jobs 2 (wall clock / scans)", per_scan[2], per_scan[1], "the same build at --jobs 1",
                    scans=n, speedup_jobs2_over_jobs1=times[1]["median_s"] / times[2]["median_s"],
@@ -366,8 +429,8 @@ def case_loader(quick: bool) -> list[dict]:
             sh = np.load(ds_dir / ds._shard[i], mmap_mode="r")
             np.asarray(sh[ds._row[i]], dtype=np.float32)
 
-    t_ours = timeit(ours, 3)
-    t_floor = timeit(floor, 3)
+    t = timeset({"ours": ours, "floor": floor}, 3)
+    t_ours, t_floor = t["ours"], t["floor"]
     n_items = len(order)
     rows_ = [row("loader: ds[i] with heatmaps, random order (per sample)",
                  {k: (v / n_items if k.endswith("_s") else v) for k, v in t_ours.items()},
@@ -456,13 +519,15 @@ def case_shard_formats(quick: bool) -> list[dict]:
 
     rows_ = []
     base = None
-    for name, fn, path, note in [
+    formats = [
         ("npy uint16, memory-mapped (chosen)", read_npy, "u16.npy", "exact to 7.7e-6"),
         ("npy float16, memory-mapped", read_f16, "f16.npy", "error up to 2.4e-4 near 1.0"),
         ("npz uint16, deflate", read_npz, "u16.npz", "inflates a whole member per read"),
         ("parquet uint16, zstd, one row group per sample", read_parquet, "u16_zstd.parquet", "decompresses per read"),
-    ]:
-        t = timeit(fn, reps)
+    ]
+    times = timeset({name: fn for name, fn, _, _ in formats}, reps)
+    for name, fn, path, note in formats:
+        t = times[name]
         per = {k: (v / len(order) if k.endswith("_s") else v) for k, v in t.items()}
         size = (fmt_dir / path).stat().st_size / n
         if base is None:
@@ -496,22 +561,86 @@ def print_table(rows: list[dict]) -> None:
             print(f"{'':4s}{k}: {v:.4g}" if isinstance(v, float) else f"{'':4s}{k}: {v}")
 
 
+def _key(r: dict) -> str:
+    return f"{r['case']} | {r['peer_name']}"
+
+
+def aggregate(runs: list[list[dict]]) -> list[dict]:
+    """Per case, across separate runs: every numeric figure's median, min and max.
+
+    Each run is a separate process on the same machine; on shared VMs the speed of
+    memory-heavy work drifts by up to 3x between minutes, so the spread across runs is
+    reported rather than one run's figures.
+    """
+    out = []
+    for r0 in runs[0]:
+        key = _key(r0)
+        same = [r for run in runs for r in run if _key(r) == key]
+        agg = {"case": r0["case"], "peer_name": r0["peer_name"], "runs": len(same)}
+        for field in sorted({k for r in same for k in r}):
+            vals = [r.get(field) for r in same]
+            if field in ("ours", "peer"):
+                med = [v["median_s"] for v in vals if v]
+                if med:
+                    agg[field] = {"median_s": statistics.median(med), "min_s": min(med), "max_s": max(med),
+                                  "runs": len(med)}
+                else:
+                    agg[field] = None
+            elif all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in vals):
+                agg[field] = {"median": statistics.median(vals), "min": min(vals), "max": max(vals)}
+            elif field not in agg:
+                agg[field] = vals[0]
+        out.append(agg)
+    return out
+
+
+def print_aggregate(rows: list[dict]) -> None:
+    print(f"{'case':58s} {'ours':>10s} {'peer':>10s}  {'peer/ours: median [min-max] over runs':s}")
+    for r in rows:
+        ratio = r.get("ratio_peer_over_ours")
+        rs = f"{ratio['median']:7.1f}x [{ratio['min']:.1f}-{ratio['max']:.1f}]" if isinstance(ratio, dict) else "-"
+        print(f"{r['case'][:58]:58s} {fmt_s(r.get('ours')):>10s} {fmt_s(r.get('peer')):>10s}  {rs}  {r['peer_name']}")
+        for k, v in r.items():
+            if k in ("case", "ours", "peer", "peer_name", "ratio_peer_over_ours", "runs"):
+                continue
+            if isinstance(v, dict) and "median" in v:
+                print(f"{'':4s}{k}: {v['median']:.4g} [{v['min']:.4g}-{v['max']:.4g}]")
+            else:
+                print(f"{'':4s}{k}: {v}")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--quick", action="store_true", help="fewer repeats")
+    ap.add_argument("--quick", action="store_true", help="fewer repeats, one run")
+    ap.add_argument("--runs", type=int, default=3, help="separate runs (processes) to aggregate (default 3)")
     ap.add_argument("--only", nargs="*", choices=sorted(CASES), help="run only these cases")
     ap.add_argument("--out", default=str(HERE / "results.json"))
     args = ap.parse_args(argv)
-    import torch
-
-    torch.set_num_threads(max(1, os.cpu_count() or 1))
     WORK.mkdir(parents=True, exist_ok=True)
-    rows = []
-    for name in args.only or list(CASES):
-        print(f"== {name}", file=sys.stderr, flush=True)
-        rows.extend(CASES[name](args.quick))
-    print_table(rows)
-    result = {"machine": machine(), "date": time.strftime("%Y-%m-%d %H:%M"), "rows": rows}
+    runs = 1 if args.quick else max(1, args.runs)
+    if runs > 1:
+        per_run = []
+        for i in range(runs):
+            tmp = WORK / f"run{i + 1}.json"
+            cmd = [sys.executable, str(Path(__file__).resolve()), "--runs", "1", "--out", str(tmp)]
+            cmd += ["--only", *args.only] if args.only else []
+            print(f"=== run {i + 1}/{runs}", file=sys.stderr, flush=True)
+            subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+            per_run.append(json.loads(tmp.read_text())["rows"])
+        rows = aggregate(per_run)
+        print_aggregate(rows)
+        result = {"machine": machine(), "date": time.strftime("%Y-%m-%d %H:%M"), "runs": runs, "aggregate": rows,
+                  "per_run": per_run}
+    else:
+        import torch
+
+        torch.set_num_threads(max(1, os.cpu_count() or 1))
+        rows = []
+        for name in args.only or list(CASES):
+            print(f"== {name}", file=sys.stderr, flush=True)
+            rows.extend(CASES[name](args.quick))
+        print_table(rows)
+        result = {"machine": machine(), "date": time.strftime("%Y-%m-%d %H:%M"), "runs": 1, "rows": rows}
     Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
     print(f"wrote {args.out}")
     return 0
