@@ -547,12 +547,9 @@ def plot_curves(run_dir: Path, epochs: list[dict], steps: list[tuple[int, int, f
     ax1.set_ylabel("landmark error (mm)")
     ax1.set_title("validation error, all 7 landmarks")
     fig.tight_layout()
-    out = run_dir / "loss.png"
-    tmp = run_dir / f".loss.tmp-{os.getpid()}.png"
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    os.replace(tmp, out)
-    return out
+    from .qc.draw import save_figure
+
+    return save_figure(fig, run_dir / "loss.png", dpi=110)
 
 
 @dataclass

@@ -10,14 +10,16 @@ oblique scans too.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 from ..geometry import axcodes_to_matrix, world_to_index
 from ..sample import resample
 
-__all__ = ["VIEWS", "SliceView", "world_slice", "label_colors"]
+__all__ = ["VIEWS", "SliceView", "world_slice", "label_colors", "save_figure"]
 
 #: For each view: (normal axis code, row direction code, column direction code).
 VIEWS = {
@@ -97,3 +99,20 @@ def label_colors() -> dict[str, tuple[float, float, float]]:
         "F": (0.6, 0.3, 1.0),
         "G": (1.0, 1.0, 0.2),
     }
+
+
+def save_figure(fig, path: str | os.PathLike, **savefig_kwargs) -> Path:
+    """Write a matplotlib figure as PNG atomically (temporary name, then rename) and close it."""
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}.png")
+    try:
+        fig.savefig(tmp, **savefig_kwargs)
+        os.replace(tmp, path)
+    finally:
+        plt.close(fig)
+        if tmp.exists():
+            tmp.unlink()
+    return path

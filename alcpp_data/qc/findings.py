@@ -26,7 +26,7 @@ import numpy as np
 
 from ..landmarks import LETTERS, landmark_table
 from ..vertebrae import NAME_TO_LABEL
-from .draw import VIEWS, SliceView, label_colors, world_slice
+from .draw import VIEWS, SliceView, label_colors, save_figure, world_slice
 
 __all__ = ["finding_figure", "draw_findings", "draw_sop_figures", "slice_panel"]
 
@@ -181,17 +181,7 @@ def finding_figure(
 
 
 def _save(fig, path: Path) -> Path:
-    plt = _plt()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}.png")
-    try:
-        fig.savefig(tmp, dpi=fig.dpi)
-        os.replace(tmp, path)
-    finally:
-        plt.close(fig)
-        if tmp.exists():
-            tmp.unlink()
-    return path
+    return save_figure(fig, path, dpi=fig.dpi)
 
 
 def _safe(text: str) -> str:

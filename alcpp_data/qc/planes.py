@@ -28,7 +28,7 @@ import numpy as np
 
 from ..landmarks import LETTERS
 from ..planning import PLANE_COLORS, Frame, Plane, PlanningError, VertebraPlan, plane_rectangle, vertebra_frame
-from .draw import VIEWS, SliceView, label_colors, world_slice
+from .draw import VIEWS, SliceView, label_colors, save_figure, world_slice
 
 __all__ = ["plot_planes", "plot_plans", "plot_sample_planes", "slice_segment", "lamina_depth"]
 
@@ -339,17 +339,7 @@ def plot_plans(
         fig.suptitle(title, fontsize=10)
     margin = 0.4 / fig.get_figheight()  # about 0.4 inch for the legend and the title
     fig.tight_layout(rect=(0, margin if handles else 0, 1, 1 - margin if title else 1))
-    png_path = Path(png_path)
-    png_path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = png_path.with_name(f".{png_path.name}.tmp-{os.getpid()}.png")
-    try:
-        fig.savefig(tmp, dpi=dpi)
-        os.replace(tmp, png_path)
-    finally:
-        plt.close(fig)
-        if tmp.exists():
-            tmp.unlink()
-    return png_path
+    return save_figure(fig, png_path, dpi=dpi)
 
 
 def plot_planes(

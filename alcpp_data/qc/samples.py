@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from ..landmarks import LETTERS
-from .draw import label_colors
+from .draw import label_colors, save_figure
 
 __all__ = ["plot_sample"]
 
@@ -75,10 +75,4 @@ def plot_sample(item: dict, png_path: str | Path, *, title: str | None = None, n
     fig.suptitle(f"{head}\nspacing (S, P, L) {sp} mm; anterior up in axial, patient's right on the left",
                  color="white", fontsize=10)
     fig.tight_layout(rect=(0, 0, 1, 0.97 if len(rows) > 1 else 0.85))
-    png_path = Path(png_path)
-    png_path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = png_path.with_name(f".{png_path.name}.tmp.png")
-    fig.savefig(tmp, dpi=80, facecolor="black")
-    plt.close(fig)
-    tmp.replace(png_path)
-    return png_path
+    return save_figure(fig, png_path, dpi=80, facecolor="black")
