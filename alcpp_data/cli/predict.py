@@ -17,7 +17,7 @@ def register(sub) -> None:
         "Exit status: 0 all requested vertebrae predicted, 3 some skipped, 1 none predicted, 2 usage error.",
     )
     p.add_argument("checkpoint", help="best.pt or last.pt of a training run")
-    p.add_argument("ct", help="CT NIfTI file (HU)")
+    p.add_argument("ct", help="CT: NIfTI file or DICOM series folder (HU)")
     p.add_argument("--mask", required=True, help="vertebra mask NIfTI on the CT's grid")
     p.add_argument("--vertebrae", default=None, help="comma-separated names, e.g. L1,L2 (default: every vertebra in the mask)")
     p.add_argument("--label-map", choices=["verse", "totalsegmentator"], default="verse",
