@@ -40,6 +40,7 @@ import numpy as np
 from . import __version__
 from .geometry import grids_match, reorder_onto_grid
 from .heatmaps import NORMALIZATIONS, gaussian_heatmaps
+from .io.atomic import TEMP_MARK, replacing, temp_path
 from .io.markups import MarkupsError, read_points, write_json_atomic
 from .io.nifti import Image, ImageReadError, read_image
 from .io.verse import CentroidError, Discovery, ScanRecord, find_scans, read_centroids
@@ -141,11 +142,9 @@ class BuildConfig:
 
 
 def _sop_digest() -> str | None:
-    try:
-        from . import sop  # noqa: F401 - optional until the label checker lands
-    except ImportError:
-        return None
-    folder = _sop_dir()
+    from .sop import sop_dir
+
+    folder = sop_dir()
     if not folder.is_dir():
         return None
     h = hashlib.sha256()
@@ -153,11 +152,6 @@ def _sop_digest() -> str | None:
         h.update(p.name.encode())
         h.update(p.read_bytes())
     return h.hexdigest()[:16]
-
-
-def _sop_dir() -> Path:
-    env = os.environ.get("ALCPP_SOP_DIR")
-    return Path(env) if env else Path(__file__).resolve().parent.parent / "sop"
 
 
 def assign_split(subject: str, seed: int, fractions: Sequence[float]) -> str:
@@ -282,11 +276,9 @@ def _skip(rec: ScanRecord, vertebra: str | None, file: Path | None, reason: str,
 
 
 def _check_landmarks(pf, ct, mask, affine, subject, cfg, slices) -> tuple[dict[str | None, list[dict]], list[dict]]:
-    """Run the SOP checks when the label checker is installed: ({vertebra: blocking findings}, all findings)."""
-    try:
-        from .sop import check_points
-    except ImportError:
-        return {}, []
+    """Run the SOP checks: ({vertebra: blocking findings}, all findings as dicts)."""
+    from .sop import check_points
+
     findings = check_points(pf, ct=ct, mask=mask, affine_ras=affine, subject=subject, slices=slices)
     blocking: dict[str | None, list[dict]] = {}
     all_f = []
@@ -552,7 +544,7 @@ def _clean_temporaries(out: Path) -> None:
     for folder in (out, out / "shards", out / STATE_DIR):
         if folder.is_dir():
             for p in folder.iterdir():
-                if p.name.startswith(".") and ".tmp-" in p.name:
+                if p.name.startswith(".") and TEMP_MARK in p.name:
                     p.unlink(missing_ok=True)
 
 
@@ -598,7 +590,7 @@ def build_dataset(
     try:
         out.mkdir(parents=True, exist_ok=True)
         (out / STATE_DIR).mkdir(exist_ok=True)
-        probe = out / STATE_DIR / f".probe.tmp-{os.getpid()}"
+        probe = temp_path(out / STATE_DIR / "probe")
         probe.write_bytes(b"")
         probe.unlink()
     except OSError as exc:
@@ -840,12 +832,11 @@ def merge_parts(out: str | os.PathLike, parts: Sequence[str | os.PathLike], *, p
                 src_f, dst_f = p / rel, out / rel
                 if sha256_file(src_f) != meta["sha256"]:
                     raise BuildError(f"{src_f}: checksum differs from its part manifest (damaged part)")
-                tmp = dst_f.with_name(f".{dst_f.name}.tmp-{os.getpid()}")
-                try:
-                    os.link(src_f, tmp)
-                except OSError:
-                    shutil.copyfile(src_f, tmp)
-                os.replace(tmp, dst_f)
+                with replacing(dst_f) as tmp:
+                    try:
+                        os.link(src_f, tmp)
+                    except OSError:
+                        shutil.copyfile(src_f, tmp)
             records.extend(part_records)
             problems.extend((d["file"], d["reason"]) for d in m["problems"])
             bar.update(1)

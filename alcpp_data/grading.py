@@ -199,8 +199,10 @@ DEFAULT_RULES = GradingRules()
 
 
 def default_rules_path() -> Path | None:
-    """``sop/grading.toml`` of this checkout, or None when the package runs without it."""
-    p = Path(__file__).resolve().parents[1] / "sop" / "grading.toml"
+    """``grading.toml`` of the SOP folder (``$ALCPP_SOP_DIR`` or this checkout's ``sop/``), or None without it."""
+    from .sop import sop_dir
+
+    p = sop_dir() / "grading.toml"
     return p if p.is_file() else None
 
 

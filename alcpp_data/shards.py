@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .io.atomic import replacing
 from .io.markups import write_json_atomic
 
 __all__ = [
@@ -91,30 +92,15 @@ def sha256_file(path: str | os.PathLike, chunk: int = 1 << 22) -> str:
     return h.hexdigest()
 
 
-def _tmp(path: Path) -> Path:
-    return path.with_name(f".{path.name}.tmp-{os.getpid()}")
-
-
 def write_npy_atomic(path: str | os.PathLike, array: np.ndarray) -> tuple[str, int]:
     """Write ``array`` as ``.npy`` under a temporary name, fsync, rename. Returns (sha256, bytes)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _tmp(path)
-    h = hashlib.sha256()
-    try:
+    with replacing(path) as tmp:
         with open(tmp, "wb") as fh:
             np.lib.format.write_array(fh, np.ascontiguousarray(array), allow_pickle=False)
             fh.flush()
             os.fsync(fh.fileno())
-        with open(tmp, "rb") as fh:
-            for b in iter(lambda: fh.read(1 << 22), b""):
-                h.update(b)
-        size = tmp.stat().st_size
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return h.hexdigest(), size
+        digest, size = sha256_file(tmp), tmp.stat().st_size
+    return digest, size
 
 
 def quantize(image: np.ndarray) -> np.ndarray:
@@ -170,15 +156,9 @@ def write_index(path: str | os.PathLike, rows: list[dict]) -> tuple[str, int]:
     )
     cols = {name: [r[name] for r in rows] for name in schema.names}
     table = pa.Table.from_pydict(cols, schema=schema)
-    tmp = _tmp(path)
-    try:
+    with replacing(path) as tmp:
         pq.write_table(table, tmp, compression="zstd", write_statistics=False)
-        size = tmp.stat().st_size
-        digest = sha256_file(tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+        digest, size = sha256_file(tmp), tmp.stat().st_size
     return digest, size
 
 

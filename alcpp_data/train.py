@@ -57,6 +57,7 @@ import torch
 
 from .decode import decode_heatmaps_torch, points_to_ras
 from .heatmaps import density_peak
+from .io.atomic import replacing
 from .landmarks import LETTERS
 from .spunet import SPUNet
 
@@ -410,13 +411,8 @@ def evaluate_model(
 
 
 def _save_checkpoint(path: Path, payload: dict) -> Path:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
+    with replacing(path) as tmp:
         torch.save(payload, tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
     return path
 
 
@@ -483,13 +479,11 @@ _CSV_COLUMNS = (["epoch", "step", "lr", "train_loss", "val_loss", "val_mm_mean",
 
 
 def _write_csv(path: Path, rows: list[dict], columns: Sequence[str]) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "w", newline="", encoding="utf-8") as fh:
+    with replacing(path) as tmp, open(tmp, "w", newline="", encoding="utf-8") as fh:
         w = csv.DictWriter(fh, fieldnames=list(columns), extrasaction="ignore")
         w.writeheader()
         for r in rows:
             w.writerow({k: ("" if r.get(k) is None else r.get(k)) for k in columns})
-    os.replace(tmp, path)
 
 
 def _clean(obj):

@@ -184,9 +184,9 @@ def test_full_disk_loses_only_that_scan(tmp_path, monkeypatch):
     def flaky(path, array):
         if "sub-b" in str(path):
             # Leave a temporary file behind the way a real ENOSPC mid-write would, then fail.
-            from alcpp_data.shards import _tmp
+            from alcpp_data.io.atomic import temp_path
 
-            _tmp(Path(path)).write_bytes(b"partial")
+            temp_path(path).write_bytes(b"partial")
             raise OSError(28, "No space left on device", str(path))
         return real(path, array)
 

@@ -14,10 +14,10 @@ from __future__ import annotations
 import argparse
 import csv
 import io
-import os
 import sys
 from pathlib import Path
 
+from ..io.atomic import replacing
 from .common import UsageError, emit_json
 
 _EPILOG = """\
@@ -61,15 +61,8 @@ def _write_csv(path: str, grades) -> None:
     for g in grades:
         w.writerow([g.subject or "", g.vertebra, g.plane, g.kind, g.grade, "" if g.value is None else g.value, g.symbol,
                     "" if g.angle_deg is None else round(g.angle_deg, 3), g.reason or ""])
-    target = Path(path)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = target.with_name(f".{target.name}.tmp-{os.getpid()}")
-    try:
+    with replacing(path) as tmp:
         tmp.write_text(buf.getvalue(), encoding="utf-8")
-        os.replace(tmp, target)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 def _stem(path: str) -> str:

@@ -35,6 +35,7 @@ from typing import Iterable, Sequence
 import numpy as np
 
 from ..geometry import lps_to_ras, ras_to_lps
+from .atomic import replacing
 
 __all__ = [
     "SCHEMA_URL",
@@ -447,16 +448,9 @@ def write_json_atomic(path: str | os.PathLike, obj, *, indent: int | None = 2, a
     ``allow_nan`` permits NaN tokens (Python-readable, not strict JSON): for internal state only.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, "w", encoding="utf-8") as fh:
-            json.dump(obj, fh, indent=indent, allow_nan=allow_nan)
-            fh.write("\n")
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    with replacing(path) as tmp, open(tmp, "w", encoding="utf-8") as fh:
+        json.dump(obj, fh, indent=indent, allow_nan=allow_nan)
+        fh.write("\n")
     return path
 
 

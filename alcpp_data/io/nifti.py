@@ -22,12 +22,14 @@ from pathlib import Path
 import nibabel as nib
 import numpy as np
 
+from .atomic import replacing
+
 try:  # optional accelerator; pure gzip fallback keeps the reader working without it
     from isal import igzip as _igzip
 except ImportError:  # pragma: no cover - exercised only where isal is missing
     _igzip = None
 
-__all__ = ["Image", "ImageReadError", "read_image", "read_header", "write_image", "atomic_path"]
+__all__ = ["Image", "ImageReadError", "read_image", "read_header", "write_image"]
 
 
 class ImageReadError(Exception):
@@ -153,13 +155,6 @@ def _read_fast(path: Path, proxy) -> np.ndarray:
     return arr
 
 
-def atomic_path(path: str | os.PathLike) -> Path:
-    """A temporary sibling name for ``path``: write there, then ``os.replace`` onto ``path``."""
-    path = Path(path)
-    suffix = "".join(path.suffixes) or ".tmp"
-    return path.with_name(f".{path.name}.tmp-{os.getpid()}{suffix}")
-
-
 def write_image(
     path: str | os.PathLike, array: np.ndarray, affine_ras: np.ndarray, *, dtype=None, qform: bool = True
 ) -> Path:
@@ -170,7 +165,6 @@ def write_image(
     are stored). Returns the path.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     data = np.asarray(array if dtype is None else np.asarray(array).astype(dtype))
     affine = np.asarray(affine_ras, dtype=np.float64)
     img = nib.Nifti1Image(data, affine)
@@ -180,11 +174,7 @@ def write_image(
         img.set_qform(affine, code=1)
     else:
         img.set_qform(None, code=0)
-    tmp = atomic_path(path)
-    try:
+    # The temporary keeps the extensions: nibabel picks gzip from ".nii.gz".
+    with replacing(path, suffix="".join(path.suffixes)) as tmp:
         nib.save(img, str(tmp))
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
     return path

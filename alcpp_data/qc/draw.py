@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from ..geometry import axcodes_to_matrix, world_to_index
+from ..io.atomic import replacing
 from ..sample import resample
 
 __all__ = ["VIEWS", "SliceView", "world_slice", "label_colors", "save_figure"]
@@ -106,13 +107,9 @@ def save_figure(fig, path: str | os.PathLike, **savefig_kwargs) -> Path:
     import matplotlib.pyplot as plt
 
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}.png")
     try:
-        fig.savefig(tmp, **savefig_kwargs)
-        os.replace(tmp, path)
+        with replacing(path, suffix=".png") as tmp:  # matplotlib picks the format from the name
+            fig.savefig(tmp, **savefig_kwargs)
     finally:
         plt.close(fig)
-        if tmp.exists():
-            tmp.unlink()
     return path
