@@ -30,7 +30,7 @@ import os
 import platform
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable, Sequence
@@ -69,6 +69,8 @@ __all__ = [
     "merge_parts",
     "load_mask",
     "load_scan",
+    "read_scan",
+    "Scan",
     "ScanError",
     "foreign_labels_note",
 ]
@@ -205,31 +207,73 @@ class ScanError(Exception):
         super().__init__(f"{file}: {reason}")
 
 
-def load_scan(ct_path: Path, mask_path: Path, label_map: str) -> tuple[Image, np.ndarray]:
-    """Read a CT and its vertebra mask onto one voxel grid: ``(ct Image, uint8/uint16 VerSe-label mask)``.
+@dataclass(frozen=True)
+class Scan:
+    """A CT and its vertebra mask on one voxel grid (what :func:`read_scan` gives).
+
+    Attributes
+    ----------
+    ct : the CT image (array in array axis order, ``affine_ras``)
+    mask : (I, J, K) uint8/uint16 VerSe-label mask on the CT's grid
+    slices : ``{label: bounding slices}`` of every non-zero mask label (:func:`alcpp_data.sample.label_slices`)
+    """
+
+    ct: Image
+    mask: np.ndarray
+    slices: dict[int, tuple[slice, slice, slice]]
+
+
+def _reason(exc: ImageReadError) -> str:
+    return str(exc).split(": ", 1)[-1]
+
+
+def _mask_and_boxes(path: Path, label_map: str):
+    mask, affine = load_mask(path, label_map)
+    return mask, affine, label_slices(mask)
+
+
+def read_scan(ct_path: Path, mask_path: Path, label_map: str) -> Scan:
+    """Read a CT and its vertebra mask onto one voxel grid, with the mask's label boxes.
+
+    The mask is read and its label boxes found on a second thread while this
+    one inflates the CT (ISA-L and zlib release the GIL while they inflate), so
+    the mask costs little wall time beyond the CT's decoding. The CT is read on
+    the calling thread on purpose: the resampling that follows reads it, and on
+    these VMs memory first written from another core reads up to 1.7x slower
+    (bench/README.md, case ``build``).
 
     The mask must hold the CT's voxels, possibly in another axis order (a DICOM CT beside a NIfTI mask
     made by another tool), which is undone exactly. ``build`` and ``predict`` both read scans here.
 
     Raises
     ------
-    ScanError naming the unreadable file, or the mask when the grids differ.
+    ScanError naming the unreadable file (the CT when both are), or the mask when the grids differ.
     """
+    ct_path, mask_path = Path(ct_path), Path(mask_path)
+    pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="alcpp-read-mask")
+    pending = pool.submit(_mask_and_boxes, mask_path, label_map)
+    pool.shutdown(wait=False)  # the thread ends with its one job
     try:
         ct_img = read_image(ct_path)
     except ImageReadError as exc:
-        raise ScanError(ct_path, str(exc).split(": ", 1)[-1]) from None
+        raise ScanError(ct_path, _reason(exc)) from None
     try:
-        mask, mask_aff = load_mask(mask_path, label_map)
+        mask, mask_aff, slices = pending.result()
     except ImageReadError as exc:
-        raise ScanError(mask_path, str(exc).split(": ", 1)[-1]) from None
+        raise ScanError(mask_path, _reason(exc)) from None
     mismatch = grids_match(ct_img.affine_ras, ct_img.shape, mask_aff, mask.shape)
     if mismatch:
         same = reorder_onto_grid(mask, mask_aff, ct_img.affine_ras, ct_img.shape)
         if same is None:
             raise ScanError(mask_path, f"CT and mask grids differ ({mismatch}); CT is {ct_path}")
-        mask = same
-    return ct_img, mask
+        mask, slices = same, label_slices(same)
+    return Scan(ct=ct_img, mask=mask, slices=slices)
+
+
+def load_scan(ct_path: Path, mask_path: Path, label_map: str) -> tuple[Image, np.ndarray]:
+    """``(ct Image, mask)`` of :func:`read_scan`. Raises :class:`ScanError`."""
+    scan = read_scan(ct_path, mask_path, label_map)
+    return scan.ct, scan.mask
 
 
 def foreign_labels_note(mask_path: Path, slices: dict, label_map: str) -> str | None:
@@ -290,8 +334,24 @@ def _check_landmarks(pf, ct, mask, affine, subject, cfg, slices) -> tuple[dict[s
     return blocking, all_f
 
 
-def process_scan(rec: ScanRecord, cfg: BuildConfig, src_root: Path, out_root: Path) -> dict:
-    """Build every vertebra of one scan; write its shard(s); return its record (never raises for bad input)."""
+def _read_for(rec: ScanRecord, cfg: BuildConfig) -> "Scan | ScanError | None":
+    """The scan's CT and mask, or the ScanError naming the bad file, or None when the scan has no mask."""
+    if rec.mask is None:
+        return None
+    try:
+        return read_scan(rec.ct, rec.mask, cfg.label_map)
+    except ScanError as exc:
+        return exc
+
+
+def process_scan(
+    rec: ScanRecord, cfg: BuildConfig, src_root: Path, out_root: Path, *, scan: "Scan | ScanError | None" = None
+) -> dict:
+    """Build every vertebra of one scan; write its shard(s); return its record (never raises for bad input).
+
+    ``scan`` is the scan as already read by :func:`read_scan` (or the ScanError it raised); without it
+    the scan is read here.
+    """
     t0 = time.perf_counter()
     record = {
         "scan_id": rec.scan_id,
@@ -308,14 +368,14 @@ def process_scan(rec: ScanRecord, cfg: BuildConfig, src_root: Path, out_root: Pa
     if rec.mask is None:
         skipped.append(_skip(rec, None, rec.ct, "no vertebra mask found beside this CT (expected ..._seg-vert_msk.nii.gz)"))
         return record
-    try:
-        ct_img, mask = load_scan(rec.ct, rec.mask, cfg.label_map)
-    except ScanError as exc:
-        skipped.append(_skip(rec, None, exc.file, exc.reason))
+    if scan is None:
+        scan = _read_for(rec, cfg)
+    if isinstance(scan, ScanError):
+        skipped.append(_skip(rec, None, scan.file, scan.reason))
         return record
+    ct_img, mask, slices = scan.ct, scan.mask, scan.slices
     affine = ct_img.affine_ras
     ct = ct_img.array
-    slices = label_slices(mask)
     note = foreign_labels_note(rec.mask, slices, cfg.label_map)
     if note:
         notes.append(note)
@@ -505,10 +565,20 @@ def _reusable(out: Path, rec: ScanRecord, cfg_hash: str) -> dict | None:
     return record
 
 
-def _worker(args) -> dict:
+def _read_safe(args) -> "Scan | ScanError | Exception | None":
+    rec, cfg = args[0], args[1]
+    try:
+        return _read_for(rec, cfg)
+    except Exception as exc:  # reported by _worker, like any other unexpected error
+        return exc
+
+
+def _worker(args, scan=None) -> dict:
     rec, cfg, src_root, out_root = args
     try:
-        record = process_scan(rec, cfg, src_root, out_root)
+        if isinstance(scan, Exception) and not isinstance(scan, ScanError):
+            raise scan
+        record = process_scan(rec, cfg, src_root, out_root, scan=scan)
     except Exception as exc:  # a bug or an unforeseen input must not take the other scans down
         record = {
             "scan_id": rec.scan_id, "subject": rec.subject, "config_hash": cfg.digest(), "inputs": {},
@@ -524,6 +594,26 @@ def _worker(args) -> dict:
         record["notes"].append(f"{_record_path(out_root, rec.scan_id)}: cannot write build record ({exc.strerror or exc}); "
                                "a rerun will build this scan again")
     return record
+
+
+def _pipeline(args: list, done: Callable[[dict], None]) -> None:
+    """One process, two stages: this thread reads scan N+1 while a second thread builds and writes scan N.
+
+    Reading is bound by inflating the CT, the rest (checks, resampling,
+    quantising, the fsynced shard write) mostly by numpy, which releases the
+    GIL, so the two overlap on two cores; at most two scans are in memory.
+    Records still reach ``done`` in order, each after its shard is written.
+    """
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="alcpp-build") as builder:
+        pending = None
+        for a in args:
+            scan = _read_safe(a)
+            if pending is not None:
+                done(pending.result())
+            pending = builder.submit(_worker, a, scan)
+            del scan
+        if pending is not None:
+            done(pending.result())
 
 
 @contextlib.contextmanager
@@ -638,8 +728,7 @@ def build_dataset(
 
         try:
             if jobs == 1 or len(todo) <= 1:
-                for a in args:
-                    done(_worker(a))
+                _pipeline(args, done)
             else:
                 import multiprocessing as mp
 

@@ -116,8 +116,8 @@ def predict_scan(
     PredictError when a file is unreadable or the CT and mask grids differ. A
     requested vertebra that the mask lacks is a problem line; the others go on.
     """
-    from .build import ScanError, foreign_labels_note, load_scan
-    from .sample import label_slices, make_sample
+    from .build import ScanError, foreign_labels_note, read_scan
+    from .sample import make_sample
     from .train import _amp_dtype, _to_input, load_checkpoint, resolve_device
 
     dev = resolve_device(str(device)) if not isinstance(device, torch.device) else device
@@ -133,10 +133,10 @@ def predict_scan(
     shape = tuple(int(s) for s in cfg["shape"])
     ct_path, mask_path = Path(ct_path), Path(mask_path)
     try:
-        ct_img, mask = load_scan(ct_path, mask_path, label_map)  # exactly as build reads a scan
+        scan = read_scan(ct_path, mask_path, label_map)  # exactly as build reads a scan
     except ScanError as exc:
         raise PredictError(str(exc)) from None
-    slices = label_slices(mask)
+    ct_img, mask, slices = scan.ct, scan.mask, scan.slices
     labels, problems = _resolve_vertebrae(slices, vertebrae, mask_path)
     result = ScanPrediction(ct_path, mask_path, ckpt_path, ckpt["dataset"].get("config_hash"), [], problems)
     note = foreign_labels_note(mask_path, slices, label_map)

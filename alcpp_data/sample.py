@@ -102,16 +102,19 @@ def label_slices(mask: np.ndarray) -> dict[int, tuple[slice, slice, slice]]:
     r = np.flatnonzero(row_has)
     if len(r) == 0:
         return {}
-    sub = rows[r]
-    ri, cc = np.nonzero(sub)
-    labels = sub[ri, cc]
-    aa, bb = np.divmod(r[ri], b_n)
+    sub = rows[r].ravel()
+    flat = np.flatnonzero(sub)
+    labels = sub[flat]
+    # Grouped by label, each group keeps the memory order of its voxels, so its
+    # first and last voxel give the label's extent along the slowest axis.
     order = np.argsort(labels, kind="stable")
-    labels = labels[order]
-    coords = (aa[order], bb[order], cc[order])
+    labels, flat = labels[order], flat[order]
     starts = np.flatnonzero(np.r_[True, labels[1:] != labels[:-1]])
-    lo = [np.minimum.reduceat(x, starts) for x in coords]
-    hi = [np.maximum.reduceat(x, starts) for x in coords]
+    ends = np.r_[starts[1:], len(labels)] - 1
+    row, cc = np.divmod(flat, c_n)
+    aa, bb = np.divmod(r[row], b_n)
+    lo = (aa[starts], np.minimum.reduceat(bb, starts), np.minimum.reduceat(cc, starts))
+    hi = (aa[ends], np.maximum.reduceat(bb, starts), np.maximum.reduceat(cc, starts))
     out = {}
     for n, label in enumerate(labels[starts].tolist()):
         s = tuple(slice(int(lo[k][n]), int(hi[k][n]) + 1) for k in range(3))
@@ -264,7 +267,8 @@ def window(hu: np.ndarray, lo: float = WINDOW_HU[0], hi: float = WINDOW_HU[1]) -
     """Eq. 2: clip HU to [lo, hi] and scale linearly to [0, 1]; float32."""
     if not hi > lo:
         raise ValueError(f"window needs hi > lo, got [{lo}, {hi}]")
-    out = (np.asarray(hu, dtype=np.float32) - np.float32(lo)) * np.float32(1.0 / (hi - lo))
+    out = np.subtract(hu, np.float32(lo), dtype=np.float32)  # one new array, then in place
+    out *= np.float32(1.0 / (hi - lo))
     return np.clip(out, 0.0, 1.0, out=out)
 
 

@@ -23,8 +23,10 @@ dataset, and the manifest only names files whose checksums it records.
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -38,6 +40,7 @@ __all__ = [
     "FORMAT_VERSION",
     "INDEX_COLUMNS",
     "sha256_file",
+    "npy_header",
     "write_npy_atomic",
     "quantize",
     "dequantize",
@@ -92,20 +95,49 @@ def sha256_file(path: str | os.PathLike, chunk: int = 1 << 22) -> str:
     return h.hexdigest()
 
 
+def npy_header(array: np.ndarray) -> bytes:
+    """The ``.npy`` header ``np.save`` writes before ``array``'s C-order bytes (format 1.0, or 2.0 when it must)."""
+    d = np.lib.format.header_data_from_array_1_0(array)
+    buf = io.BytesIO()
+    try:
+        np.lib.format.write_array_header_1_0(buf, d)
+    except ValueError:  # a header over 64 KiB (a huge structured dtype): format 2.0
+        buf = io.BytesIO()
+        np.lib.format.write_array_header_2_0(buf, d)
+    return buf.getvalue()
+
+
 def write_npy_atomic(path: str | os.PathLike, array: np.ndarray) -> tuple[str, int]:
-    """Write ``array`` as ``.npy`` under a temporary name, fsync, rename. Returns (sha256, bytes)."""
+    """Write ``array`` as ``.npy`` under a temporary name, fsync, rename. Returns (sha256 of the file, bytes).
+
+    The bytes are those of ``np.save`` of the array in C order (a Fortran-ordered array is written as C). The checksum is taken from memory on a
+    second thread while the file is written and synced (hashlib releases the
+    GIL on large buffers), instead of reading the file back afterwards.
+    """
+    array = np.require(array, requirements="C")  # keeps 0-d arrays 0-d, unlike ascontiguousarray
+    if array.dtype.hasobject:
+        raise TypeError(f"{path}: object arrays cannot be written as shards")
+    header = npy_header(array)
+    body = memoryview(array.reshape(-1)).cast("B")
+    h = hashlib.sha256(header)
     with replacing(path) as tmp:
-        with open(tmp, "wb") as fh:
-            np.lib.format.write_array(fh, np.ascontiguousarray(array), allow_pickle=False)
-            fh.flush()
-            os.fsync(fh.fileno())
-        digest, size = sha256_file(tmp), tmp.stat().st_size
-    return digest, size
+        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="alcpp-sha256") as pool:
+            hashed = pool.submit(h.update, body)
+            with open(tmp, "wb") as fh:
+                fh.write(header)
+                fh.write(body)
+                fh.flush()
+                os.fsync(fh.fileno())
+            hashed.result()
+    return h.hexdigest(), len(header) + body.nbytes
 
 
 def quantize(image: np.ndarray) -> np.ndarray:
     """[0, 1] float -> uint16, ``round(image * 65535)``."""
-    return np.rint(np.clip(image, 0.0, 1.0) * QUANT_SCALE).astype(np.uint16)
+    x = np.clip(image, 0.0, 1.0)  # a new array, scaled and rounded in place
+    x *= QUANT_SCALE
+    np.rint(x, out=x)
+    return x.astype(np.uint16)
 
 
 def dequantize(q: np.ndarray) -> np.ndarray:

@@ -206,13 +206,18 @@ class Sop:
 
 
 def sop_dir() -> Path:
-    """The SOP folder: ``$ALCPP_SOP_DIR`` if set, else the repository's ``sop/`` beside the package."""
+    """The SOP folder: ``$ALCPP_SOP_DIR`` if set; else the checkout's ``sop/`` beside the package;
+    else the copy a wheel install ships inside the package (``alcpp_data/_sop``)."""
     env = os.environ.get("ALCPP_SOP_DIR")
     if env:
         return Path(env)
     import alcpp_data
 
-    return Path(alcpp_data.__file__).resolve().parent.parent / "sop"
+    here = Path(alcpp_data.__file__).resolve().parent
+    checkout = here.parent / "sop"
+    if (checkout / "landmarks.toml").is_file():
+        return checkout
+    return here / "_sop"
 
 
 _SOP_CACHE: dict[tuple[str, int, int], Sop] = {}

@@ -63,23 +63,54 @@ def timeit(fn, repeats: int, warmup: int = 1) -> dict:
     return {"median_s": statistics.median(ts), "min_s": min(ts), "max_s": max(ts), "repeats": repeats}
 
 
+def _cpu_s() -> float:
+    """CPU seconds of this process and of its children that have been waited for (user + system)."""
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
+
+
 def timeset(fns: dict, repeats: int, warmup: int = 1) -> dict:
     """Time several functions with their repeats interleaved (a, b, c, a, b, c, ...).
 
     On shared machines the speed drifts between seconds; interleaving exposes every
-    contender to the same drift, so ratios within one run stay meaningful.
+    contender to the same drift, so ratios within one run stay meaningful. A value
+    may be a ``(setup, fn)`` pair: ``setup`` runs untimed before each call. Besides
+    wall-clock seconds, the CPU seconds each call used (threads and child processes
+    included) are recorded as ``cpu_median_s``.
     """
+    pairs = {k: (v if isinstance(v, tuple) else (None, v)) for k, v in fns.items()}
     for _ in range(warmup):
-        for fn in fns.values():
+        for setup, fn in pairs.values():
+            if setup:
+                setup()
             fn()
     ts = {k: [] for k in fns}
+    cpu = {k: [] for k in fns}
     for _ in range(repeats):
-        for k, fn in fns.items():
-            t = time.perf_counter()
+        for k, (setup, fn) in pairs.items():
+            if setup:
+                setup()
+            c, t = _cpu_s(), time.perf_counter()
             fn()
             ts[k].append(time.perf_counter() - t)
-    return {k: {"median_s": statistics.median(v), "min_s": min(v), "max_s": max(v), "repeats": repeats}
+            cpu[k].append(_cpu_s() - c)
+    return {k: {"median_s": statistics.median(v), "min_s": min(v), "max_s": max(v), "repeats": repeats,
+                "cpu_median_s": statistics.median(cpu[k]), "samples_s": v, "cpu_samples_s": cpu[k]}
             for k, v in ts.items()}
+
+
+def paired_ratio(a: dict, b: dict, key: str = "samples_s") -> float:
+    """Median over repeats of a_i / b_i, for two contenders timed in the same rounds of :func:`timeset`.
+
+    Each pair ran seconds apart, so it shares the machine's drift; the median of the pairs'
+    ratios is steadier than the ratio of the two medians.
+    """
+    return statistics.median(x / y for x, y in zip(a[key], b[key]))
+
+
+def scaled(t: dict, n: int) -> dict:
+    """A timing (whole batch of ``n`` items) as seconds per item; repeat lists are scaled too."""
+    return {k: (([x / n for x in v] if isinstance(v, list) else v / n) if k.endswith("_s") else v) for k, v in t.items()}
 
 
 def row(case: str, ours: dict, peer: dict | None, peer_name: str, **extra) -> dict:
@@ -312,15 +343,27 @@ def _read_pair(paths) -> None:
 
 
 def _build_breakdown(src: Path, scans) -> dict:
-    """Where one build's time goes (ms per scan), by wrapping the steps process_scan calls."""
+    """Where one build's wall time goes (ms per scan), by wrapping the steps process_scan calls.
+
+    "read_ct_mask_label_boxes" is ``read_scan``: the CT inflating on the calling thread while the mask is
+    read and its label boxes found on a second one.
+    """
     import functools
 
     import alcpp_data.build as B
 
-    steps = {"read_ct_and_mask": "load_scan", "label_boxes": "label_slices", "label_checks": "_check_landmarks",
+    steps = {"read_ct_mask_label_boxes": "read_scan", "label_checks": "_check_landmarks",
              "crop_resample_window": "make_sample", "quantize": "quantize", "write_shard_fsync_sha256": "write_npy_atomic"}
     acc = {k: 0.0 for k in steps}
-    saved = {name: getattr(B, name) for name in steps.values()}
+
+    def owner(name):
+        obj, attr = B, name
+        if "." in name:
+            cls, attr = name.split(".")
+            obj = getattr(B, cls)
+        return obj, attr
+
+    saved = {name: getattr(*owner(name)) for name in steps.values()}
 
     def wrap(key, fn):
         @functools.wraps(fn)
@@ -333,7 +376,7 @@ def _build_breakdown(src: Path, scans) -> dict:
         return inner
 
     for key, name in steps.items():
-        setattr(B, name, wrap(key, saved[name]))
+        setattr(*owner(name), wrap(key, saved[name]))
     try:
         t0 = time.perf_counter()
         for r in scans:
@@ -341,7 +384,7 @@ def _build_breakdown(src: Path, scans) -> dict:
         total = time.perf_counter() - t0
     finally:
         for name, fn in saved.items():
-            setattr(B, name, fn)
+            setattr(*owner(name), fn)
     out = {k: 1e3 * v / len(scans) for k, v in acc.items()}
     out["other"] = 1e3 * total / len(scans) - sum(out.values())
     out["total"] = 1e3 * total / len(scans)
@@ -373,28 +416,35 @@ def case_build(quick: bool) -> list[dict]:
             list(pool.map(_read_pair, [(str(r.ct), str(r.mask)) for r in scans]))
 
     def build(jobs):
-        def run():
-            target = WORK / f"ds_jobs{jobs}"
-            shutil.rmtree(target, ignore_errors=True)
-            build_dataset(src, target, BuildConfig(), jobs=jobs, progress=False, log=lambda m: None)
-        return run
+        target = WORK / f"ds_jobs{jobs}"
 
-    t = timeset({"floor": floor, "floor2": floor_parallel, 1: build(1), 2: build(2)}, reps, warmup=0)
+        def clear():
+            shutil.rmtree(target, ignore_errors=True)
+
+        def run():
+            build_dataset(src, target, BuildConfig(), jobs=jobs, progress=False, log=lambda m: None)
+        return clear, run
+
+    # Each round: the floor then the build it is compared with, then the same for two processes.
+    t = timeset({"floor": floor, 1: build(1), "floor2": floor_parallel, 2: build(2)}, reps, warmup=0)
     breakdown = _build_breakdown(src, scans)
     floor_t, floor2_t = t["floor"], t["floor2"]
     out = []
     times = {1: t[1], 2: t[2]}
     n = len(scans)
-    per_scan = {k: {kk: (vv / n if kk.endswith("_s") else vv) for kk, vv in v.items()} for k, v in times.items()}
-    floor_scan = {kk: (vv / n if kk.endswith("_s") else vv) for kk, vv in floor_t.items()}
+
+    per_scan = {k: scaled(v, n) for k, v in times.items()}
+    floor_scan = scaled(floor_t, n)
     samples = sum(1 for _ in (WORK / "ds_jobs1" / "shards").iterdir())
     out.append(row("build per scan, --jobs 1 (vs decode floor)", per_scan[1], floor_scan, "decode floor: read CT + mask",
-                   scans=n, ratio_build_over_floor=per_scan[1]["median_s"] / floor_scan["median_s"],
+                   scans=n, ratio_build_over_floor=paired_ratio(times[1], floor_t),
+                   cpu_ratio_build_over_floor=paired_ratio(times[1], floor_t, "cpu_samples_s"),
                    **{f"ms_per_scan_{k}": v for k, v in breakdown.items()},
                    ct_bytes=int(np.mean([r.ct.stat().st_size for r in scans]))))
     out.append(row("build per scan, --jobs 2 (wall clock / scans)", per_scan[2], per_scan[1], "the same build at --jobs 1",
-                   scans=n, speedup_jobs2_over_jobs1=times[1]["median_s"] / times[2]["median_s"],
-                   decode_floor_speedup_2_processes=floor_t["median_s"] / floor2_t["median_s"],
+                   scans=n, speedup_jobs2_over_jobs1=paired_ratio(times[1], times[2]),
+                   decode_floor_speedup_2_processes=paired_ratio(floor_t, floor2_t),
+                   cpu_s_per_scan_jobs1=per_scan[1]["cpu_median_s"], cpu_s_per_scan_jobs2=per_scan[2]["cpu_median_s"],
                    shards_written=samples))
     return out
 
@@ -433,8 +483,8 @@ def case_loader(quick: bool) -> list[dict]:
     t_ours, t_floor = t["ours"], t["floor"]
     n_items = len(order)
     rows_ = [row("loader: ds[i] with heatmaps, random order (per sample)",
-                 {k: (v / n_items if k.endswith("_s") else v) for k, v in t_ours.items()},
-                 {k: (v / n_items if k.endswith("_s") else v) for k, v in t_floor.items()},
+                 scaled(t_ours, n_items),
+                 scaled(t_floor, n_items),
                  "numpy floor: mmap + copy of the image bytes only",
                  samples_per_s_per_core=n_items / t_ours["median_s"],
                  bytes_per_sample_on_disk=int(sum((ds_dir / f).stat().st_size for f in set(ds._shard)) / n))]
@@ -445,7 +495,7 @@ def case_loader(quick: bool) -> list[dict]:
             torch.stack([torch.zeros(7, 72, 128, 128), torch.zeros(7, 72, 128, 128)])
 
     t_cf = timeit(collate_floor, 3)
-    per = lambda t: {k: (v / n if k.endswith("_s") else v) for k, v in t.items()}  # noqa: E731
+    per = lambda t: scaled(t, n)  # noqa: E731
     for heat in (True, False):
         ds_h = ShardDataset(ds_dir, heatmaps=heat)
         for workers in (0, 2):
@@ -528,7 +578,7 @@ def case_shard_formats(quick: bool) -> list[dict]:
     times = timeset({name: fn for name, fn, _, _ in formats}, reps)
     for name, fn, path, note in formats:
         t = times[name]
-        per = {k: (v / len(order) if k.endswith("_s") else v) for k, v in t.items()}
+        per = scaled(t, len(order))
         size = (fmt_dir / path).stat().st_size / n
         if base is None:
             base = per

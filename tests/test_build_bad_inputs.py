@@ -222,3 +222,62 @@ def test_other_config_in_out_is_refused(tmp_path):
         build_dataset(root, out, BuildConfig(allow_unlabelled=True, sigma=3.0), progress=False)
     build_dataset(root, out, BuildConfig(allow_unlabelled=True, sigma=3.0), progress=False, overwrite=True, log=lambda m: None)
     assert read_manifest(out)["config"]["sigma"] == 3.0
+
+
+def test_read_scan_names_the_ct_when_ct_and_mask_are_both_bad(tmp_path):
+    """The mask is read on a second thread: its error must not hide the CT's, nor the CT's be lost."""
+    from alcpp_data.build import ScanError, read_scan
+
+    ct, mask = good_scan()
+    bad_mask = mask.astype(np.float32)
+    bad_mask[0, 0, 0] = 0.5
+    ct_path = put(tmp_path, "sub-both", ct, bad_mask)
+    ct_path.write_bytes(ct_path.read_bytes()[:3000])
+    mask_path = tmp_path / "01_training" / "derivatives" / "sub-both" / "sub-both_seg-vert_msk.nii.gz"
+    with pytest.raises(ScanError) as info:
+        read_scan(ct_path, mask_path, "verse")
+    assert info.value.file == ct_path and "truncated" in info.value.reason
+    write_image(ct_path, ct, AFF)  # a good CT: now the mask is the one named
+    with pytest.raises(ScanError) as info:
+        read_scan(ct_path, mask_path, "verse")
+    assert info.value.file == mask_path and "non-integer" in info.value.reason
+
+
+def test_read_scan_boxes_are_those_of_the_mask_on_the_ct_grid(tmp_path):
+    """A mask stored in another axis order is put onto the CT's grid, and its label boxes follow it."""
+    from alcpp_data.build import read_scan
+    from alcpp_data.sample import label_slices
+
+    ct, mask = good_scan()
+    ct_path = put(tmp_path, "sub-perm", ct)
+    # The same voxels with array axes 0 and 2 swapped and axis 1 reversed: a different affine, same world.
+    perm = np.ascontiguousarray(mask.transpose(2, 1, 0)[:, ::-1, :])
+    aff = AFF[:, [2, 1, 0, 3]].copy()
+    aff[:3, 3] += AFF[:3, 1] * (SHAPE[1] - 1)
+    aff[:3, 1] = -AFF[:3, 1]
+    mask_path = tmp_path / "m.nii.gz"
+    write_image(mask_path, perm, aff)
+    scan = read_scan(ct_path, mask_path, "verse")
+    assert np.array_equal(scan.mask, mask)
+    assert scan.slices == label_slices(mask) and set(scan.slices) == {20, 21}
+
+
+def test_unexpected_error_while_reading_loses_only_that_scan(tmp_path, monkeypatch):
+    """A bug raised on the mask-reading thread reaches the report as an 'unexpected error' for that scan only."""
+    import alcpp_data.build as b
+
+    root = tmp_path / "src"
+    put(root, "sub-a", *good_scan(0))
+    put(root, "sub-b", *good_scan(1))
+    put(root, "sub-c", *good_scan(2))
+    real = b.load_mask
+
+    def buggy(path, label_map):
+        if "sub-b" in str(path):
+            raise RuntimeError("planted bug")
+        return real(path, label_map)
+
+    monkeypatch.setattr(b, "load_mask", buggy)
+    report = build_dataset(root, tmp_path / "out", BuildConfig(allow_unlabelled=True), progress=False, log=lambda m: None)
+    assert set(read_index(tmp_path / "out")["scan_id"]) == {"sub-a", "sub-c"}
+    assert any(s["scan_id"] == "sub-b" and "unexpected error (RuntimeError: planted bug)" in s["reason"] for s in report.skipped)

@@ -78,6 +78,19 @@ def read_header(path: str | os.PathLike) -> nib.Nifti1Image:
     return img
 
 
+def _checked_grid(path: Path, img) -> tuple[tuple[int, ...], np.ndarray]:
+    """The header's full shape and its affine, refusing what this toolkit cannot use (one line naming the file)."""
+    shape = tuple(int(s) for s in img.shape)
+    if len(shape) < 3:
+        raise ImageReadError(f"{path}: image has {len(shape)} dimensions, expected 3")
+    if len(shape) > 3 and any(s != 1 for s in shape[3:]):
+        raise ImageReadError(f"{path}: image has shape {shape}; only 3D volumes are supported")
+    affine = np.asarray(img.affine, dtype=np.float64)
+    if not np.all(np.isfinite(affine)) or abs(np.linalg.det(affine[:3, :3])) < 1e-12:
+        raise ImageReadError(f"{path}: header affine is singular or not finite")
+    return shape, affine
+
+
 def read_image(path: str | os.PathLike, *, fast: bool = True) -> Image:
     """Read a 3D NIfTI image (``.nii`` or ``.nii.gz``), or a DICOM CT series (folder or one of its files).
 
@@ -103,14 +116,7 @@ def read_image(path: str | os.PathLike, *, fast: bool = True) -> Image:
     if is_dicom_path(path):
         return read_dicom_series(path)
     img = read_header(path)
-    shape = tuple(int(s) for s in img.shape)
-    if len(shape) < 3:
-        raise ImageReadError(f"{path}: image has {len(shape)} dimensions, expected 3")
-    if len(shape) > 3 and any(s != 1 for s in shape[3:]):
-        raise ImageReadError(f"{path}: image has shape {shape}; only 3D volumes are supported")
-    affine = np.asarray(img.affine, dtype=np.float64)
-    if not np.all(np.isfinite(affine)) or abs(np.linalg.det(affine[:3, :3])) < 1e-12:
-        raise ImageReadError(f"{path}: header affine is singular or not finite")
+    shape, affine = _checked_grid(path, img)
     proxy = img.dataobj
     try:
         if fast and str(path).endswith(".gz") and hasattr(proxy, "offset"):
@@ -119,7 +125,9 @@ def read_image(path: str | os.PathLike, *, fast: bool = True) -> Image:
             array = np.asanyarray(proxy)
     except ImageReadError:
         raise
-    except (EOFError, OSError, zlib.error, ValueError) as exc:
+    except EOFError:
+        raise ImageReadError(f"{path}: truncated: the gzip stream ends before its end marker (was the copy cut short?)") from None
+    except (OSError, zlib.error, ValueError) as exc:
         raise ImageReadError(f"{path}: voxel data unreadable ({type(exc).__name__}: {exc})") from None
     array = array.reshape(shape[:3])
     return Image(array=array, affine_ras=affine, path=path)
