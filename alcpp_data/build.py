@@ -30,8 +30,9 @@ import os
 import platform
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor, as_completed
+from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor, as_completed, wait
 from dataclasses import asdict, dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Callable, Iterable, Sequence
 
@@ -42,7 +43,7 @@ from .geometry import grids_match, reorder_onto_grid
 from .heatmaps import NORMALIZATIONS, gaussian_heatmaps
 from .io.atomic import TEMP_MARK, replacing, temp_path
 from .io.markups import MarkupsError, read_points, write_json_atomic
-from .io.nifti import Image, ImageReadError, read_image
+from .io.nifti import BufferPool, Image, ImageReadError, read_image
 from .io.verse import CentroidError, Discovery, ScanRecord, find_scans, read_centroids
 from .landmarks import LETTERS, landmark_table
 from .sample import SAMPLE_AXCODES, SAMPLE_SHAPE, WINDOW_HU, label_slices, make_sample, map_points, points_inside
@@ -174,9 +175,13 @@ def part_of(subject: str, count: int) -> int:
 # ----------------------------------------------------------------------------- one scan
 
 
-def load_mask(path: Path, label_map: str) -> tuple[np.ndarray, np.ndarray]:
-    """Read a vertebra mask as uint8 VerSe labels. Float masks are rounded; non-integer values refused."""
-    img = read_image(path)
+def load_mask(path: Path, label_map: str, *, buffers: BufferPool | None = None, taken: list | None = None
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """Read a vertebra mask as uint8 VerSe labels. Float masks are rounded; non-integer values refused.
+
+    ``buffers``/``taken``: as for :func:`alcpp_data.io.nifti.read_image`.
+    """
+    img = read_image(path, buffers=buffers, taken=taken)
     m = img.array
     if m.dtype.kind == "f":
         if not np.all(np.isfinite(m)):
@@ -227,38 +232,35 @@ def _reason(exc: ImageReadError) -> str:
     return str(exc).split(": ", 1)[-1]
 
 
-def _mask_and_boxes(path: Path, label_map: str):
-    mask, affine = load_mask(path, label_map)
+def _mask_and_boxes(path: Path, label_map: str, buffers: BufferPool | None, taken: list | None):
+    mask, affine = load_mask(path, label_map, buffers=buffers, taken=taken)
     return mask, affine, label_slices(mask)
 
 
-def read_scan(ct_path: Path, mask_path: Path, label_map: str) -> Scan:
-    """Read a CT and its vertebra mask onto one voxel grid, with the mask's label boxes.
-
-    The mask is read and its label boxes found on a second thread while this
-    one inflates the CT (ISA-L and zlib release the GIL while they inflate), so
-    the mask costs little wall time beyond the CT's decoding. The CT is read on
-    the calling thread on purpose: the resampling that follows reads it, and on
-    these VMs memory first written from another core reads up to 1.7x slower
-    (bench/README.md, case ``build``).
-
-    The mask must hold the CT's voxels, possibly in another axis order (a DICOM CT beside a NIfTI mask
-    made by another tool), which is undone exactly. ``build`` and ``predict`` both read scans here.
-
-    Raises
-    ------
-    ScanError naming the unreadable file (the CT when both are), or the mask when the grids differ.
-    """
-    ct_path, mask_path = Path(ct_path), Path(mask_path)
-    pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="alcpp-read-mask")
-    pending = pool.submit(_mask_and_boxes, mask_path, label_map)
-    pool.shutdown(wait=False)  # the thread ends with its one job
+def _fulfil(fut: Future, fn, *args) -> Future:
+    """Run ``fn(*args)`` on this thread and settle ``fut`` with its result or exception."""
     try:
-        ct_img = read_image(ct_path)
+        result = fn(*args)
+    except Exception as exc:  # handed to whoever asks for the result, as a pool would
+        fut.set_exception(exc)
+    else:
+        fut.set_result(result)
+    return fut
+
+
+def _run_here(fn, *args) -> Future:
+    """Run ``fn(*args)`` on this thread; its result or exception as a finished Future."""
+    return _fulfil(Future(), fn, *args)
+
+
+def _join_scan(ct_path: Path, mask_path: Path, ct_future: Future, mask_future: Future) -> Scan:
+    """The Scan from a CT read and a mask read (either may still be running): the CT's error first."""
+    try:
+        ct_img = ct_future.result()
     except ImageReadError as exc:
         raise ScanError(ct_path, _reason(exc)) from None
     try:
-        mask, mask_aff, slices = pending.result()
+        mask, mask_aff, slices = mask_future.result()
     except ImageReadError as exc:
         raise ScanError(mask_path, _reason(exc)) from None
     mismatch = grids_match(ct_img.affine_ras, ct_img.shape, mask_aff, mask.shape)
@@ -270,8 +272,40 @@ def read_scan(ct_path: Path, mask_path: Path, label_map: str) -> Scan:
     return Scan(ct=ct_img, mask=mask, slices=slices)
 
 
+def read_scan(ct_path: Path, mask_path: Path, label_map: str, *, buffers: BufferPool | None = None,
+              taken: list | None = None) -> Scan:
+    """Read a CT and its vertebra mask onto one voxel grid, with the mask's label boxes.
+
+    The mask is read and its label boxes found on a second thread while this
+    one inflates the CT (the inflater does not hold the GIL), so the mask costs
+    little wall time beyond the CT's decoding.
+
+    The mask must hold the CT's voxels, possibly in another axis order (a DICOM CT beside a NIfTI mask
+    made by another tool), which is undone exactly. ``build`` and ``predict`` both read scans here.
+
+    ``buffers``/``taken``: inflate into buffers of this pool and list them in ``taken``, for the caller
+    to give back when done with the scan (:class:`alcpp_data.io.nifti.BufferPool`).
+
+    Raises
+    ------
+    ScanError naming the unreadable file (the CT when both are), or the mask when the grids differ.
+    """
+    ct_path, mask_path = Path(ct_path), Path(mask_path)
+    mask_taken: list = []
+    pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="alcpp-read-mask")
+    mask_future = pool.submit(_mask_and_boxes, mask_path, label_map, buffers, mask_taken)
+    pool.shutdown(wait=False)  # the thread ends with its one job
+    try:
+        ct_future = _run_here(partial(read_image, buffers=buffers, taken=taken), ct_path)
+        return _join_scan(ct_path, mask_path, ct_future, mask_future)
+    finally:
+        if taken is not None:
+            wait([mask_future])  # every buffer the mask thread took is listed before this returns
+            taken.extend(mask_taken)
+
+
 def load_scan(ct_path: Path, mask_path: Path, label_map: str) -> tuple[Image, np.ndarray]:
-    """``(ct Image, mask)`` of :func:`read_scan`. Raises :class:`ScanError`."""
+    """``(ct Image, mask)`` of :func:`read_scan` (no buffer pool). Raises :class:`ScanError`."""
     scan = read_scan(ct_path, mask_path, label_map)
     return scan.ct, scan.mask
 
@@ -334,12 +368,13 @@ def _check_landmarks(pf, ct, mask, affine, subject, cfg, slices) -> tuple[dict[s
     return blocking, all_f
 
 
-def _read_for(rec: ScanRecord, cfg: BuildConfig) -> "Scan | ScanError | None":
+def _read_for(rec: ScanRecord, cfg: BuildConfig, buffers: BufferPool | None = None, taken: list | None = None
+              ) -> "Scan | ScanError | None":
     """The scan's CT and mask, or the ScanError naming the bad file, or None when the scan has no mask."""
     if rec.mask is None:
         return None
     try:
-        return read_scan(rec.ct, rec.mask, cfg.label_map)
+        return read_scan(rec.ct, rec.mask, cfg.label_map, buffers=buffers, taken=taken)
     except ScanError as exc:
         return exc
 
@@ -565,15 +600,32 @@ def _reusable(out: Path, rec: ScanRecord, cfg_hash: str) -> dict | None:
     return record
 
 
-def _read_safe(args) -> "Scan | ScanError | Exception | None":
+def _read_safe(args, buffers: BufferPool, taken: list) -> "Scan | ScanError | Exception | None":
     rec, cfg = args[0], args[1]
     try:
-        return _read_for(rec, cfg)
+        return _read_for(rec, cfg, buffers, taken)
     except Exception as exc:  # reported by _worker, like any other unexpected error
         return exc
 
 
-def _worker(args, scan=None) -> dict:
+_PROCESS_BUFFERS: BufferPool | None = None  # a worker process's pool, kept from one scan to the next
+
+
+def _pooled_worker(args) -> dict:
+    """A worker process's task: read the scan into this process's buffer pool, build it, hand the buffers back."""
+    global _PROCESS_BUFFERS
+    if _PROCESS_BUFFERS is None:
+        _PROCESS_BUFFERS = BufferPool()
+    taken: list = []
+    try:
+        return _worker(args, _read_safe(args, _PROCESS_BUFFERS, taken))
+    finally:
+        for buf in taken:
+            _PROCESS_BUFFERS.give(buf)
+
+
+def _worker(args, scan: "Scan | ScanError | Exception | None") -> dict:
+    """Build one scan already read (or the error reading it raised) and write its record; never raises."""
     rec, cfg, src_root, out_root = args
     try:
         if isinstance(scan, Exception) and not isinstance(scan, ScanError):
@@ -596,24 +648,72 @@ def _worker(args, scan=None) -> dict:
     return record
 
 
-def _pipeline(args: list, done: Callable[[dict], None]) -> None:
-    """One process, two stages: this thread reads scan N+1 while a second thread builds and writes scan N.
+def _boxes_of(mask_future: Future):
+    mask, affine = mask_future.result()
+    return mask, affine, label_slices(mask)
 
-    Reading is bound by inflating the CT, the rest (checks, resampling,
-    quantising, the fsynced shard write) mostly by numpy, which releases the
-    GIL, so the two overlap on two cores; at most two scans are in memory.
-    Records still reach ``done`` in order, each after its shard is written.
+
+def _build_after_read(args, ct_future: Future, mask_future: Future) -> dict:
+    """The pipeline's build stage for one scan: wait for its CT and mask, find the label boxes, build."""
+    rec = args[0]
+    scan = None
+    if rec.mask is not None:
+        try:
+            scan = _join_scan(rec.ct, rec.mask, ct_future, _run_here(_boxes_of, mask_future))
+        except Exception as exc:  # a ScanError is reported as such, anything else as an unexpected error
+            scan = exc
+    return _worker(args, scan)
+
+
+def _pipeline(args: list, done: Callable[[dict], None]) -> None:
+    """One process, two threads: this one inflates scan after scan (CT, then mask); the other builds them.
+
+    The inflater does not need the GIL, so it runs at full speed beside the
+    build stage (label boxes, checks, resampling, the fsynced shard write:
+    mostly numpy), and the two stages take about as long on a CT-sized scan.
+    At most two scans are in memory, inflated into reused buffers; records
+    reach ``done`` in order, each after its shard is written.
     """
+    buffers = BufferPool()
+    jobs: list[tuple[Future, list]] = []
+    pending: tuple[Future, ...] = ()
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="alcpp-build") as builder:
-        pending = None
-        for a in args:
-            scan = _read_safe(a)
-            if pending is not None:
-                done(pending.result())
-            pending = builder.submit(_worker, a, scan)
-            del scan
-        if pending is not None:
-            done(pending.result())
+        try:
+            for a in args:
+                rec, cfg = a[0], a[1]
+                taken: list = []
+                pending = ct_future, mask_future = Future(), Future()
+                jobs.append((builder.submit(_build_after_read, a, ct_future, mask_future), taken))
+                if rec.mask is None:  # nothing to build: nothing is read
+                    ct_future.set_result(None)
+                    mask_future.set_result(None)
+                else:
+                    _fulfil(ct_future, partial(read_image, buffers=buffers, taken=taken), rec.ct)
+                    _fulfil(mask_future, partial(load_mask, buffers=buffers, taken=taken), rec.mask, cfg.label_map)
+                while len(jobs) > 1:  # scan N+1 is read: wait for scan N, then its buffers serve scan N+2
+                    job, job_taken = jobs.pop(0)
+                    done(job.result())
+                    for buf in job_taken:
+                        buffers.give(buf)
+            for job, _ in jobs:
+                done(job.result())
+        finally:
+            for fut in pending:  # interrupted while reading: free the build stage
+                if not fut.done():
+                    fut.set_exception(BuildError("the build was interrupted"))
+
+
+def _run_scans(args: list, jobs: int, done: Callable[[dict], None]) -> None:
+    """Build every scan of ``args``: the two-thread pipeline in this process, or ``jobs`` worker processes."""
+    if jobs == 1 or len(args) <= 1:
+        _pipeline(args, done)
+        return
+    import multiprocessing as mp
+
+    with ProcessPoolExecutor(max_workers=min(jobs, len(args)), mp_context=mp.get_context("fork")) as pool:
+        futures = [pool.submit(_pooled_worker, a) for a in args]
+        for fut in as_completed(futures):
+            done(fut.result())
 
 
 @contextlib.contextmanager
@@ -727,15 +827,7 @@ def build_dataset(
             bar.set_postfix(samples=sum(len(r["rows"]) for r in records.values()), refresh=False)
 
         try:
-            if jobs == 1 or len(todo) <= 1:
-                _pipeline(args, done)
-            else:
-                import multiprocessing as mp
-
-                with ProcessPoolExecutor(max_workers=min(jobs, len(todo)), mp_context=mp.get_context("fork")) as pool:
-                    futures = [pool.submit(_worker, a) for a in args]
-                    for fut in as_completed(futures):
-                        done(fut.result())
+            _run_scans(args, jobs, done)
         finally:
             bar.close()
         try:

@@ -394,7 +394,7 @@ def _build_breakdown(src: Path, scans) -> dict:
 def case_build(quick: bool) -> list[dict]:
     """Whole build per scan vs the decode floor (read CT + mask only), at --jobs 1 and 2."""
     from alcpp_data.build import BuildConfig, build_dataset
-    from alcpp_data.io.nifti import read_image
+    from alcpp_data.io.nifti import BufferPool, read_image
     from alcpp_data.io.verse import find_scans
 
     n_scans = 2 if quick else 4
@@ -405,6 +405,16 @@ def case_build(quick: bool) -> list[dict]:
         for r in scans:
             read_image(r.ct)
             read_image(r.mask)
+
+    def floor_reused_buffers():
+        # The same reads into buffers reused from scan to scan (as the build does): no fresh memory to fault in.
+        pool = BufferPool()
+        for r in scans:
+            taken: list = []
+            read_image(r.ct, buffers=pool, taken=taken)
+            read_image(r.mask, buffers=pool, taken=taken)
+            for b in taken:
+                pool.give(b)
 
     reps = 1 if quick else 5
 
@@ -426,7 +436,8 @@ def case_build(quick: bool) -> list[dict]:
         return clear, run
 
     # Each round: the floor then the build it is compared with, then the same for two processes.
-    t = timeset({"floor": floor, 1: build(1), "floor2": floor_parallel, 2: build(2)}, reps, warmup=0)
+    t = timeset({"floor": floor, "floor_reused": floor_reused_buffers, 1: build(1), "floor2": floor_parallel, 2: build(2)},
+                reps, warmup=0)
     breakdown = _build_breakdown(src, scans)
     floor_t, floor2_t = t["floor"], t["floor2"]
     out = []
@@ -438,6 +449,8 @@ def case_build(quick: bool) -> list[dict]:
     samples = sum(1 for _ in (WORK / "ds_jobs1" / "shards").iterdir())
     out.append(row("build per scan, --jobs 1 (vs decode floor)", per_scan[1], floor_scan, "decode floor: read CT + mask",
                    scans=n, ratio_build_over_floor=paired_ratio(times[1], floor_t),
+                   ratio_build_over_floor_reused_buffers=paired_ratio(times[1], t["floor_reused"]),
+                   floor_reused_buffers_ms_per_scan=1e3 * t["floor_reused"]["median_s"] / n,
                    cpu_ratio_build_over_floor=paired_ratio(times[1], floor_t, "cpu_samples_s"),
                    **{f"ms_per_scan_{k}": v for k, v in breakdown.items()},
                    ct_bytes=int(np.mean([r.ct.stat().st_size for r in scans]))))

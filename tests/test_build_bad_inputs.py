@@ -272,10 +272,10 @@ def test_unexpected_error_while_reading_loses_only_that_scan(tmp_path, monkeypat
     put(root, "sub-c", *good_scan(2))
     real = b.load_mask
 
-    def buggy(path, label_map):
+    def buggy(path, label_map, **kw):
         if "sub-b" in str(path):
             raise RuntimeError("planted bug")
-        return real(path, label_map)
+        return real(path, label_map, **kw)
 
     monkeypatch.setattr(b, "load_mask", buggy)
     report = build_dataset(root, tmp_path / "out", BuildConfig(allow_unlabelled=True), progress=False, log=lambda m: None)

@@ -195,7 +195,33 @@ def test_grade_usage_errors(tmp_path, spine, capsys):
     bad.write_text("[perpendicularity\n")
     assert main(["grade", "--reference", str(lm), "--predicted", str(lm), "--rules", str(bad)]) == 2
     err = capsys.readouterr().err
-    assert "pair in order" in err and str(bad) in err and "Traceback" not in err
+    assert "2 --reference file(s) but 1 --predicted" in err and str(bad) in err and "Traceback" not in err
+
+
+def test_grade_pairs_several_files_by_scan_id_not_by_order(tmp_path, capsys):
+    """Subjects given in different orders (and one prediction missing) never grade one subject's planes
+    against another's landmarks."""
+    refs, preds = [], []
+    for n, shift in enumerate((0.0, 25.0, -40.0)):
+        table = {v: np.asarray(p) + [0.0, 0.0, shift] for v, p in spine_table(rng=np.random.default_rng(n), jitter_mm=1.0).items()}
+        refs.append(_write_landmarks(tmp_path / f"sub-{n:02d}_landmarks.mrk.json", table))
+        preds.append(tmp_path / f"sub-{n:02d}_planes.mrk.json")
+        assert main(["plan", str(refs[-1]), "--out", str(preds[-1])]) == 0
+    capsys.readouterr()
+    doc_path = tmp_path / "g.json"
+    args = ["grade", "--reference", *map(str, refs), "--predicted", *map(str, preds[::-1]), "--json", str(doc_path), "--quiet"]
+    assert main(args) == 0
+    doc = json.loads(doc_path.read_text())
+    assert {p["grade"] for p in doc["planes"]} == {"A"} and len(doc["planes"]) == 3 * 12
+    assert main(["grade", "--reference", *map(str, refs), "--predicted", *map(str, preds[:2])]) == 2
+    err = capsys.readouterr().err
+    assert f"no --predicted file for {refs[2]}" in err
+    # Names without a shared id pair in the order given, and say so.
+    other = [tmp_path / f"prediction{n}.mrk.json" for n in range(3)]
+    for src, dst in zip(preds, other):
+        dst.write_bytes(src.read_bytes())
+    assert main(["grade", "--reference", *map(str, refs), "--predicted", *map(str, other), "--quiet"]) == 0
+    assert "paired in the order given" in capsys.readouterr().out
 
 
 def test_grade_noise_study_prints_the_table_beside_the_papers(tmp_path, spine, capsys):

@@ -102,3 +102,42 @@ def test_write_is_atomic_and_round_trips(tmp_path):
     assert [q.name for q in p.parent.iterdir()] == ["w.nii.gz"]
     back = read_image(p)
     assert np.array_equal(back.array, data) and np.allclose(back.affine_ras, aff)
+
+
+@pytest.mark.parametrize("reader", ["in-memory", "file-object"])
+def test_both_inflaters_and_pooled_buffers_give_get_fdata_values(tmp_path, monkeypatch, reader):
+    """The in-memory ISA-L reader, the file-object fallback, and reading into reused buffers agree with nibabel."""
+    import alcpp_data.io.nifti as nifti
+
+    if reader == "file-object":
+        monkeypatch.setattr(nifti, "_MemoryGzipReader", None)
+    rng = np.random.default_rng(1)
+    big = _save(tmp_path, "big.nii.gz", rng.integers(-1024, 3000, size=(31, 17, 23)).astype(np.int16))
+    small = _save(tmp_path, "small.nii.gz", rng.integers(0, 30, size=(9, 8, 7)).astype(np.uint8))
+    pool = nifti.BufferPool()
+    for _ in range(2):  # the second round reuses the first round's buffers
+        taken: list = []
+        arrays = [read_image(p, buffers=pool, taken=taken).array for p in (big, small)]
+        assert len(taken) == 2 and taken[0] is not taken[1]
+        for p, a in zip((big, small), arrays):
+            assert np.array_equal(a, nib.load(str(p)).get_fdata())
+        for b in taken:
+            pool.give(b)
+    truncated = tmp_path / "cut.nii.gz"
+    truncated.write_bytes(big.read_bytes()[:1500])
+    with pytest.raises(ImageReadError, match="truncated"):
+        read_image(truncated, buffers=pool, taken=[])
+
+
+def test_buffer_pool_hands_a_buffer_to_one_taker_at_a_time():
+    from alcpp_data.io.nifti import BufferPool
+
+    pool = BufferPool(keep=2)
+    a, b = pool.take(100), pool.take(100)
+    assert a is not b and a.nbytes >= 100
+    pool.give(a)
+    assert pool.take(50) is a  # the smallest free buffer that fits
+    assert pool.take(50) is not a  # a is taken again: a new one
+    for buf in (a, b, pool.take(10), pool.take(1000)):
+        pool.give(buf)
+    assert len(pool._free) == 2 and min(x.nbytes for x in pool._free) >= 100  # keeps the largest

@@ -38,7 +38,8 @@ def register(sub) -> None:
     )
     p.add_argument("--reference", nargs="+", metavar="REF", help="reference landmark file(s)")
     p.add_argument("--predicted", nargs="+", metavar="PRED",
-                   help="plane markups, plan JSON, or landmark/predictions file(s); paired with --reference in order")
+                   help="plane markups, plan JSON, or landmark/predictions file(s); several files pair with "
+                   "--reference by the scan id their names start with (sub-01_landmarks.mrk.json ~ sub-01_planes.mrk.json)")
     p.add_argument("--noise-study", nargs="+", metavar="REF",
                    help="landmark files or folders: perturb, plan and grade against themselves")
     p.add_argument("--error-mm", type=float, default=0.65, help="noise study: mean 3D landmark error (default 0.65)")
@@ -73,6 +74,43 @@ def _stem(path: str) -> str:
     return name
 
 
+def _scan_keys(paths: list[str]) -> list[str]:
+    """A scan id per file name: the stem without its last ``_part`` (``sub-01_landmarks`` -> ``sub-01``)."""
+    stems = [_stem(p) for p in paths]
+    return [st.rsplit("_", 1)[0] if "_" in st else st for st in stems]
+
+
+def pair_files(references: list[str], predicted: list[str]) -> tuple[list[tuple[str, str]], str | None]:
+    """Pair reference and predicted files: ``([(ref, pred), ...], note or None)``.
+
+    One of each pairs directly. Several pair by the scan id their names start
+    with (the name up to its last ``_``), so a missing or extra file cannot
+    shift the pairs; when the names carry no usable id (ids repeat, or none
+    match at all) and the counts agree, they pair in the order given, with a
+    note saying so. Raises :class:`UsageError` naming the unpaired files.
+    """
+    if len(references) == 1 and len(predicted) == 1:
+        return [(references[0], predicted[0])], None
+    kr, kp = _scan_keys(references), _scan_keys(predicted)
+    unique = len(set(kr)) == len(kr) and len(set(kp)) == len(kp)
+    if unique and set(kr) & set(kp):
+        lonely_r = [r for r, k in zip(references, kr) if k not in set(kp)]
+        lonely_p = [p for p, k in zip(predicted, kp) if k not in set(kr)]
+        if lonely_r or lonely_p:
+            parts = []
+            if lonely_r:
+                parts.append(f"no --predicted file for {', '.join(lonely_r)}")
+            if lonely_p:
+                parts.append(f"no --reference file for {', '.join(lonely_p)}")
+            raise UsageError("files pair by the scan id their names start with: " + "; ".join(parts))
+        by_key = dict(zip(kp, predicted))
+        return [(r, by_key[k]) for r, k in zip(references, kr)], None
+    if len(references) != len(predicted):
+        raise UsageError(f"{len(references)} --reference file(s) but {len(predicted)} --predicted, and their names share "
+                         "no scan id to pair them by")
+    return list(zip(references, predicted)), "the file names share no scan id: files paired in the order given"
+
+
 def run(args) -> int:
     from ..grading import RulesError, load_rules
 
@@ -86,8 +124,6 @@ def run(args) -> int:
         return _noise(args, rules)
     if not args.reference or not args.predicted:
         raise UsageError("give --reference REF and --predicted PRED (or --noise-study REF)")
-    if len(args.reference) != len(args.predicted):
-        raise UsageError(f"{len(args.reference)} --reference file(s) but {len(args.predicted)} --predicted: they pair in order")
     return _grade(args, rules)
 
 
@@ -98,8 +134,11 @@ def _grade(args, rules) -> int:
 
     out = sys.stderr if args.json == "-" else sys.stdout
     report = GradingReport()
-    several = len(args.reference) > 1
-    for ref_path, pred_path in zip(args.reference, args.predicted):
+    pairs, pairing_note = pair_files(args.reference, args.predicted)
+    if pairing_note:
+        print(pairing_note, file=out)
+    several = len(pairs) > 1
+    for ref_path, pred_path in pairs:
         try:
             reference = load_landmarks(ref_path, subject=args.subject)
             loaded = load_planes(pred_path, subject=args.subject)

@@ -1,12 +1,13 @@
 """NIfTI reading and writing: nibabel's header logic, a faster inflater, atomic writes.
 
 nibabel parses the header and decides the data offset, dtype, byte order,
-array order and scaling; only the voxel bytes are read here, inflated with
-ISA-L (python-isal, when installed) straight into the array's memory. That is
-about twice as fast as the zlib stream nibabel reads through (REFERENCE.md
-section 6: 0.37 s vs 0.68 s for an 85 MB scan) and needs no second copy of
-the data; no library
-offers "nibabel header + fast inflate", hence this small module. Values are
+array order and scaling; only the voxel bytes are read here: the compressed
+file is read whole and inflated by ISA-L's C gzip reader (python-isal)
+straight into the array's memory. That is about twice as fast as the zlib
+stream nibabel reads through (REFERENCE.md section 6: 0.37 s vs 0.68 s for an
+85 MB scan), needs no second copy of the data, and keeps its speed beside other
+busy threads (it does not need the GIL while it inflates). No library offers
+"nibabel header + fast inflate", hence this small module. Values are
 identical to ``nibabel.load(path).get_fdata()`` (the array keeps its stored
 integer dtype when there is no scaling, which represents the same numbers).
 """
@@ -15,6 +16,7 @@ from __future__ import annotations
 
 import gzip
 import os
+import threading
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,8 +30,17 @@ try:  # optional accelerator; pure gzip fallback keeps the reader working withou
     from isal import igzip as _igzip
 except ImportError:  # pragma: no cover - exercised only where isal is missing
     _igzip = None
+try:
+    # ISA-L's C gzip reader over an in-memory stream. Fed the whole compressed file, it inflates into
+    # the array without taking the GIL between blocks: reading from a file object instead, it must
+    # take the GIL for every 512 KiB block, and beside a busy Python thread (the build's other stage)
+    # each block waits for the interpreter's switch interval, which made the read 4.7x slower
+    # (bench/README.md, case "build"). Named with an underscore by python-isal but documented there.
+    from isal.isal_zlib import _GzipReader as _MemoryGzipReader
+except ImportError:  # pragma: no cover - older python-isal: the file-object path below
+    _MemoryGzipReader = None
 
-__all__ = ["Image", "ImageReadError", "read_image", "read_header", "write_image"]
+__all__ = ["Image", "ImageReadError", "BufferPool", "read_image", "read_header", "write_image"]
 
 
 class ImageReadError(Exception):
@@ -54,6 +65,45 @@ class Image:
     @property
     def shape(self) -> tuple[int, int, int]:
         return tuple(self.array.shape[:3])  # type: ignore[return-value]
+
+
+class BufferPool:
+    """Byte buffers handed out for inflating scans and handed back when the scan is done with.
+
+    A CT-sized array that is freed goes back to the kernel, and the next
+    scan's array faults in and zeroes the same amount of fresh memory again:
+    about a third of the time of reading a 512x512x300 scan on these VMs
+    (``bench/README.md``, case ``build``). A build that reads scan after scan
+    inflates into buffers from a pool instead. Thread-safe. The caller must not
+    use an array read into a buffer after giving that buffer back.
+
+    Parameters
+    ----------
+    keep : at most this many free buffers are kept (the largest ones)
+    """
+
+    def __init__(self, keep: int = 4):
+        self._free: list[np.ndarray] = []
+        self._keep = int(keep)
+        self._lock = threading.Lock()
+
+    def take(self, nbytes: int) -> np.ndarray:
+        """A uint8 buffer of at least ``nbytes`` (the smallest free one that fits, else a new one)."""
+        with self._lock:
+            fits = [b for b in self._free if b.nbytes >= nbytes]
+            if fits:
+                buf = min(fits, key=lambda b: b.nbytes)
+                self._free = [b for b in self._free if b is not buf]
+                return buf
+        return np.empty(max(int(nbytes), 1), dtype=np.uint8)
+
+    def give(self, buf: np.ndarray) -> None:
+        """Return a buffer from :meth:`take`."""
+        with self._lock:
+            if not any(b is buf for b in self._free):
+                self._free.append(buf)
+            self._free.sort(key=lambda b: b.nbytes, reverse=True)
+            del self._free[self._keep :]
 
 
 def read_header(path: str | os.PathLike) -> nib.Nifti1Image:
@@ -91,7 +141,8 @@ def _checked_grid(path: Path, img) -> tuple[tuple[int, ...], np.ndarray]:
     return shape, affine
 
 
-def read_image(path: str | os.PathLike, *, fast: bool = True) -> Image:
+def read_image(path: str | os.PathLike, *, fast: bool = True, buffers: "BufferPool | None" = None,
+               taken: list | None = None) -> Image:
     """Read a 3D NIfTI image (``.nii`` or ``.nii.gz``), or a DICOM CT series (folder or one of its files).
 
     A DICOM series goes to :func:`alcpp_data.io.dicom.read_dicom_series`.
@@ -100,6 +151,8 @@ def read_image(path: str | os.PathLike, *, fast: bool = True) -> Image:
     ----------
     path : file path
     fast : use the whole-stream inflater (default); False reads through nibabel
+    buffers, taken : inflate ``.nii.gz`` voxels into a buffer from this pool, and append that buffer to
+        ``taken`` (to be given back by the caller once the image is no longer used)
 
     Returns
     -------
@@ -120,7 +173,7 @@ def read_image(path: str | os.PathLike, *, fast: bool = True) -> Image:
     proxy = img.dataobj
     try:
         if fast and str(path).endswith(".gz") and hasattr(proxy, "offset"):
-            array = _read_fast(path, proxy)
+            array = _read_fast(path, proxy, buffers, taken)
         else:
             array = np.asanyarray(proxy)
     except ImageReadError:
@@ -133,21 +186,38 @@ def read_image(path: str | os.PathLike, *, fast: bool = True) -> Image:
     return Image(array=array, affine_ras=affine, path=path)
 
 
-def _read_fast(path: Path, proxy) -> np.ndarray:
+def _fill(reader, buf: memoryview) -> int:
+    """``readinto`` until ``buf`` is full or the stream ends; the number of bytes read."""
+    got = 0
+    while got < len(buf):
+        n = reader.readinto(buf[got:])
+        if not n:
+            break
+        got += n
+    return got
+
+
+def _read_fast(path: Path, proxy, buffers: "BufferPool | None" = None, taken: list | None = None) -> np.ndarray:
     """Inflate the voxel bytes straight into the array's memory (no intermediate copy of the stream)."""
     dtype = np.dtype(proxy.dtype)
     count = int(np.prod(proxy.shape))
-    arr = np.empty(count, dtype=dtype)
+    if buffers is not None and count:
+        raw = buffers.take(count * dtype.itemsize)
+        if taken is not None:
+            taken.append(raw)
+        arr = raw[: count * dtype.itemsize].view(dtype)
+    else:
+        arr = np.empty(count, dtype=dtype)
     buf = memoryview(arr).cast("B")
-    opener = _igzip.open if _igzip is not None else gzip.open
-    with opener(path, "rb") as fh:
-        skipped = len(fh.read(proxy.offset))
-        got = 0
-        while got < len(buf):
-            n = fh.readinto(buf[got:])
-            if not n:
-                break
-            got += n
+    if _MemoryGzipReader is not None:
+        reader = _MemoryGzipReader(path.read_bytes())
+        skipped = _fill(reader, memoryview(bytearray(proxy.offset)))
+        got = _fill(reader, buf)
+    else:
+        opener = _igzip.open if _igzip is not None else gzip.open
+        with opener(path, "rb") as fh:
+            skipped = _fill(fh, memoryview(bytearray(proxy.offset)))
+            got = _fill(fh, buf)
     if skipped < proxy.offset or got < len(buf):
         raise ImageReadError(
             f"{path}: truncated: header promises {count * dtype.itemsize} bytes of voxel data "
