@@ -219,10 +219,48 @@ def case_loading(quick: bool) -> list[dict]:
     a = read_image(ct).array
     identical = bool(np.array_equal(a, nib.load(str(ct)).get_fdata()))
     size = ct.stat().st_size
+    busy = _beside_a_busy_thread(ct, reps)
     return [
         row("load 512x512x300 int16 .nii.gz", ours, fdata, "nibabel get_fdata()", bytes=size, bit_identical_hu=identical),
         row("load 512x512x300 int16 .nii.gz", ours, dataobj, "np.asanyarray(img.dataobj)", bytes=size, bit_identical_hu=identical),
+        row("load that scan beside a busy Python thread", busy["ours"], busy["file"],
+            "the same ISA-L reader fed from a file object", alone_s=ours["median_s"]),
     ]
+
+
+def _beside_a_busy_thread(ct: Path, reps: int) -> dict:
+    """read_image while another thread runs pure Python, against the ISA-L reader fed from a file object.
+
+    A build inflates on one thread while another one works; a reader that must take the GIL for every
+    block waits for the interpreter's switch interval each time the other thread holds it.
+    """
+    import threading
+
+    import alcpp_data.io.nifti as nifti
+
+    stop = threading.Event()
+
+    def spin():
+        x = 0
+        while not stop.is_set():
+            for i in range(1000):
+                x += i
+
+    def file_object_reader():
+        saved = nifti._MemoryGzipReader
+        nifti._MemoryGzipReader = None
+        try:
+            nifti.read_image(ct)
+        finally:
+            nifti._MemoryGzipReader = saved
+
+    th = threading.Thread(target=spin, daemon=True)
+    th.start()
+    try:
+        return timeset({"ours": lambda: nifti.read_image(ct), "file": file_object_reader}, reps)
+    finally:
+        stop.set()
+        th.join()
 
 
 def case_preprocess(quick: bool) -> list[dict]:
@@ -435,13 +473,16 @@ def case_build(quick: bool) -> list[dict]:
             build_dataset(src, target, BuildConfig(), jobs=jobs, progress=False, log=lambda m: None)
         return clear, run
 
-    # Each round: the floor then the build it is compared with, then the same for two processes.
-    t = timeset({"floor": floor, "floor_reused": floor_reused_buffers, 1: build(1), "floor2": floor_parallel, 2: build(2)},
-                reps, warmup=0)
+    # Two sets of rounds. (1) the floor, the same reads into reused buffers, the --jobs 1 build. (2) for the
+    # scaling, the floor and --jobs 1 against their two-process counterparts. They are kept apart because
+    # a two-process build leaves ~130 MB of freshly written shards whose writeback and page reclaim land in
+    # whatever runs next: interference between contenders, not drift that interleaving could even out.
+    t = timeset({"floor": floor, "floor_reused": floor_reused_buffers, 1: build(1)}, reps, warmup=0)
+    scaling = timeset({"floor": floor, "floor2": floor_parallel, 1: build(1), 2: build(2)}, reps, warmup=0)
     breakdown = _build_breakdown(src, scans)
-    floor_t, floor2_t = t["floor"], t["floor2"]
+    floor_t = t["floor"]
     out = []
-    times = {1: t[1], 2: t[2]}
+    times = {1: t[1], 2: scaling[2]}
     n = len(scans)
 
     per_scan = {k: scaled(v, n) for k, v in times.items()}
@@ -454,10 +495,12 @@ def case_build(quick: bool) -> list[dict]:
                    cpu_ratio_build_over_floor=paired_ratio(times[1], floor_t, "cpu_samples_s"),
                    **{f"ms_per_scan_{k}": v for k, v in breakdown.items()},
                    ct_bytes=int(np.mean([r.ct.stat().st_size for r in scans]))))
-    out.append(row("build per scan, --jobs 2 (wall clock / scans)", per_scan[2], per_scan[1], "the same build at --jobs 1",
-                   scans=n, speedup_jobs2_over_jobs1=paired_ratio(times[1], times[2]),
-                   decode_floor_speedup_2_processes=paired_ratio(floor_t, floor2_t),
-                   cpu_s_per_scan_jobs1=per_scan[1]["cpu_median_s"], cpu_s_per_scan_jobs2=per_scan[2]["cpu_median_s"],
+    jobs1_in_scaling = scaled(scaling[1], n)
+    out.append(row("build per scan, --jobs 2 (wall clock / scans)", per_scan[2], jobs1_in_scaling, "the same build at --jobs 1",
+                   scans=n, speedup_jobs2_over_jobs1=paired_ratio(scaling[1], scaling[2]),
+                   decode_floor_speedup_2_processes=paired_ratio(scaling["floor"], scaling["floor2"]),
+                   cpu_s_per_scan_jobs1=jobs1_in_scaling["cpu_median_s"], cpu_s_per_scan_jobs2=per_scan[2]["cpu_median_s"],
+                   cores_busy_jobs1=jobs1_in_scaling["cpu_median_s"] / jobs1_in_scaling["median_s"],
                    shards_written=samples))
     return out
 
