@@ -116,7 +116,7 @@ def predict_scan(
     PredictError when a file is unreadable or the CT and mask grids differ. A
     requested vertebra that the mask lacks is a problem line; the others go on.
     """
-    from .build import ScanError, foreign_labels_note, read_scan
+    from .scan import ScanError, foreign_labels_note, read_scan
     from .sample import make_sample
     from .train import _amp_dtype, _to_input, load_checkpoint, resolve_device
 

@@ -17,7 +17,6 @@ import shutil
 import statistics
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -269,9 +268,8 @@ def case_preprocess(quick: bool) -> list[dict]:
     from monai.data import MetaTensor
     from monai.transforms import Orientation, Resize, ScaleIntensityRange, SpatialCrop
 
-    from alcpp_data import geometry as g
     from alcpp_data.io.nifti import read_image
-    from alcpp_data.sample import label_slices, make_sample, resample, window
+    from alcpp_data.sample import label_slices, make_sample
 
     ct_p, mask_p = WORK / "scan_ct.nii.gz", WORK / "scan_msk.nii.gz"
     realistic_scan(ct_p, mask_p)
@@ -575,13 +573,10 @@ def case_loader(quick: bool) -> list[dict]:
 
 def case_shard_formats(quick: bool) -> list[dict]:
     """The shard-format decision: read time per random sample and bytes per sample, same images."""
-    import io as _io
-
     import pyarrow as pa
     import pyarrow.parquet as pq
 
     from alcpp_data import ShardDataset
-    from alcpp_data.build import BuildConfig, build_dataset
     from alcpp_data.shards import dequantize
 
     ds_dir = WORK / "ds_loader"

@@ -1,0 +1,183 @@
+"""One scan: a CT and its vertebra mask read onto one voxel grid, with the mask's label boxes.
+
+``build`` and ``predict`` read every scan through :func:`read_scan`, so the
+two see the same voxels: the mask reordered onto the CT's array order when a
+tool wrote it in another one, foreign label numbering translated, float masks
+rounded (or refused when they are not label maps), and one :class:`ScanError`
+naming the file when something is wrong. The small Future helpers let the
+build's pipeline read a scan on one thread and build it on another.
+"""
+
+from __future__ import annotations
+
+from concurrent.futures import Future, ThreadPoolExecutor, wait
+from dataclasses import dataclass
+from functools import partial
+from pathlib import Path
+
+import numpy as np
+
+from .geometry import grids_match, reorder_onto_grid
+from .io.nifti import BufferPool, Image, ImageReadError, read_image
+from .sample import label_slices
+from .vertebrae import VERSE_NAMES, relabel
+
+__all__ = [
+    "Scan",
+    "ScanError",
+    "read_scan",
+    "load_scan",
+    "load_mask",
+    "join_scan",
+    "settle",
+    "finished",
+    "foreign_labels_note",
+]
+
+
+
+
+def load_mask(path: Path, label_map: str, *, buffers: BufferPool | None = None, taken: list | None = None
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """Read a vertebra mask as uint8 VerSe labels. Float masks are rounded; non-integer values refused.
+
+    ``buffers``/``taken``: as for :func:`alcpp_data.io.nifti.read_image`.
+    """
+    img = read_image(path, buffers=buffers, taken=taken)
+    m = img.array
+    if m.dtype.kind == "f":
+        if not np.all(np.isfinite(m)):
+            raise ImageReadError(f"{path}: mask holds non-finite values")
+        r = np.rint(m)
+        dev = np.abs(m - r)
+        if float(dev.max(initial=0)) > 1e-3:
+            at = np.unravel_index(int(np.argmax(dev)), m.shape)
+            raise ImageReadError(f"{path}: mask has non-integer values (e.g. {float(m[at]):g} at voxel {tuple(int(i) for i in at)}): not a label map")
+        m = r
+    if m.dtype.kind not in "iuf":
+        raise ImageReadError(f"{path}: mask dtype {m.dtype} is not numeric")
+    if m.dtype not in (np.uint8, np.uint16):  # the common label dtypes need no range pass over the volume
+        lo, top = (float(m.min(initial=0)), float(m.max(initial=0)))
+        if lo < 0:
+            raise ImageReadError(f"{path}: mask has negative labels (min {lo:g})")
+        if top > 65535:
+            raise ImageReadError(f"{path}: mask label {top:g} is out of range")
+        m = m.astype(np.uint16 if top > 255 else np.uint8, copy=False)
+    return relabel(m, label_map), img.affine_ras
+
+
+class ScanError(Exception):
+    """A CT / mask pair that cannot be used: ``file`` is the culprit, ``reason`` one line."""
+
+    def __init__(self, file: Path, reason: str):
+        self.file, self.reason = Path(file), reason
+        super().__init__(f"{file}: {reason}")
+
+
+@dataclass(frozen=True)
+class Scan:
+    """A CT and its vertebra mask on one voxel grid (what :func:`read_scan` gives).
+
+    Attributes
+    ----------
+    ct : the CT image (array in array axis order, ``affine_ras``)
+    mask : (I, J, K) uint8/uint16 VerSe-label mask on the CT's grid
+    slices : ``{label: bounding slices}`` of every non-zero mask label (:func:`alcpp_data.sample.label_slices`)
+    """
+
+    ct: Image
+    mask: np.ndarray
+    slices: dict[int, tuple[slice, slice, slice]]
+
+
+def _reason(exc: ImageReadError) -> str:
+    return str(exc).split(": ", 1)[-1]
+
+
+def _mask_and_boxes(path: Path, label_map: str, buffers: BufferPool | None, taken: list | None):
+    mask, affine = load_mask(path, label_map, buffers=buffers, taken=taken)
+    return mask, affine, label_slices(mask)
+
+
+def settle(fut: Future, fn, *args) -> Future:
+    """Run ``fn(*args)`` on this thread and settle ``fut`` with its result or exception."""
+    try:
+        result = fn(*args)
+    except Exception as exc:  # handed to whoever asks for the result, as a pool would
+        fut.set_exception(exc)
+    else:
+        fut.set_result(result)
+    return fut
+
+
+def finished(fn, *args) -> Future:
+    """Run ``fn(*args)`` on this thread; its result or exception as a finished Future."""
+    return settle(Future(), fn, *args)
+
+
+def join_scan(ct_path: Path, mask_path: Path, ct_future: Future, mask_future: Future) -> Scan:
+    """The Scan from a CT read and a mask read (either may still be running): the CT's error first."""
+    try:
+        ct_img = ct_future.result()
+    except ImageReadError as exc:
+        raise ScanError(ct_path, _reason(exc)) from None
+    try:
+        mask, mask_aff, slices = mask_future.result()
+    except ImageReadError as exc:
+        raise ScanError(mask_path, _reason(exc)) from None
+    mismatch = grids_match(ct_img.affine_ras, ct_img.shape, mask_aff, mask.shape)
+    if mismatch:
+        same = reorder_onto_grid(mask, mask_aff, ct_img.affine_ras, ct_img.shape)
+        if same is None:
+            raise ScanError(mask_path, f"CT and mask grids differ ({mismatch}); CT is {ct_path}")
+        mask, slices = same, label_slices(same)
+    return Scan(ct=ct_img, mask=mask, slices=slices)
+
+
+def read_scan(ct_path: Path, mask_path: Path, label_map: str, *, buffers: BufferPool | None = None,
+              taken: list | None = None) -> Scan:
+    """Read a CT and its vertebra mask onto one voxel grid, with the mask's label boxes.
+
+    The mask is read and its label boxes found on a second thread while this
+    one inflates the CT (the inflater does not hold the GIL), so the mask costs
+    little wall time beyond the CT's decoding.
+
+    The mask must hold the CT's voxels, possibly in another axis order (a DICOM CT beside a NIfTI mask
+    made by another tool), which is undone exactly. ``build`` and ``predict`` both read scans here.
+
+    ``buffers``/``taken``: inflate into buffers of this pool and list them in ``taken``, for the caller
+    to give back when done with the scan (:class:`alcpp_data.io.nifti.BufferPool`).
+
+    Raises
+    ------
+    ScanError naming the unreadable file (the CT when both are), or the mask when the grids differ.
+    """
+    ct_path, mask_path = Path(ct_path), Path(mask_path)
+    mask_taken: list = []
+    pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="alcpp-read-mask")
+    mask_future = pool.submit(_mask_and_boxes, mask_path, label_map, buffers, mask_taken)
+    pool.shutdown(wait=False)  # the thread ends with its one job
+    try:
+        ct_future = finished(partial(read_image, buffers=buffers, taken=taken), ct_path)
+        return join_scan(ct_path, mask_path, ct_future, mask_future)
+    finally:
+        if taken is not None:
+            wait([mask_future])  # every buffer the mask thread took is listed before this returns
+            taken.extend(mask_taken)
+
+
+def load_scan(ct_path: Path, mask_path: Path, label_map: str) -> tuple[Image, np.ndarray]:
+    """``(ct Image, mask)`` of :func:`read_scan` (no buffer pool). Raises :class:`ScanError`."""
+    scan = read_scan(ct_path, mask_path, label_map)
+    return scan.ct, scan.mask
+
+
+def foreign_labels_note(mask_path: Path, slices: dict, label_map: str) -> str | None:
+    """A one-line note for mask labels that are not VerSe vertebrae (ignored), with a numbering hint."""
+    foreign = sorted(l for l in slices if l not in VERSE_NAMES)
+    if not foreign:
+        return None
+    hint = ""
+    if label_map == "verse" and any(29 <= l <= 50 for l in foreign):
+        hint = " (labels 26-50 look like TotalSegmentator numbering: use --label-map totalsegmentator)"
+    return f"{mask_path}: labels {', '.join(map(str, foreign))} are not VerSe vertebra labels (1-28); ignored{hint}"
