@@ -85,6 +85,27 @@ def test_separable_and_general_paths_agree_on_axis_aligned_grids():
     assert np.abs(a - b).max() < 1e-3
 
 
+@pytest.mark.parametrize("dtype", [np.int16, np.float32, np.float64])
+def test_oblique_path_is_trilinear_at_the_output_voxel_centres(dtype):
+    """On an oblique source, every output voxel equals trilinear interpolation of the source at that
+    voxel centre mapped into source indices (scipy's map_coordinates as the reference), air outside."""
+    from scipy import ndimage
+
+    rng = np.random.default_rng(3)
+    shape = (40, 44, 30)
+    src = rng.normal(100, 300, size=shape).astype(dtype)
+    src_aff = source_affine("LPS", (0.8, 0.9, 1.4), 7.0, shape=shape, seed=2)
+    assert g.signed_permutation(src_aff[:3, :3]) is None  # really oblique
+    out_shape = (18, 24, 20)
+    out_aff = g.grid_affine([-10, -12, -9], [10, 12, 9], out_shape)
+    out = resample(src, src_aff, out_aff, out_shape)
+    ijk_out = np.indices(out_shape).reshape(3, -1).T
+    ijk_src = g.world_to_index(g.index_to_world(ijk_out, out_aff), src_aff)
+    padded = np.pad(src.astype(np.float64), 1, constant_values=AIR_HU)  # air beyond the outermost voxel centres
+    ref = ndimage.map_coordinates(padded, (ijk_src + 1).T, order=1, mode="nearest").reshape(out_shape)
+    assert np.abs(out - ref).max() < 1e-3 * 300
+
+
 def test_outside_the_scan_is_air():
     src = np.full((10, 10, 10), 500.0, dtype=np.float32)
     aff = np.eye(4)
