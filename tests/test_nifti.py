@@ -141,3 +141,16 @@ def test_buffer_pool_hands_a_buffer_to_one_taker_at_a_time():
     for buf in (a, b, pool.take(10), pool.take(1000)):
         pool.give(buf)
     assert len(pool._free) == 2 and min(x.nbytes for x in pool._free) >= 100  # keeps the largest
+
+
+def test_multi_member_gzip_reads_like_nibabel(tmp_path):
+    """Block-gzip writers (bgzip, some pigz modes) store a .nii.gz as several gzip members back to back."""
+    data = np.random.default_rng(2).integers(-1000, 2000, size=(23, 19, 17)).astype(np.int16)
+    src = _save(tmp_path, "one.nii", data)
+    raw = src.read_bytes()
+    cuts = [0, 200, 5000, len(raw) // 2, len(raw)]  # a cut inside the header, and two inside the voxels
+    multi = tmp_path / "multi.nii.gz"
+    multi.write_bytes(b"".join(gzip.compress(raw[a:b]) for a, b in zip(cuts[:-1], cuts[1:])))
+    img = read_image(multi)
+    assert np.array_equal(img.array, nib.load(str(multi)).get_fdata())
+    assert np.array_equal(img.array, data)
