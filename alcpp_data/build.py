@@ -45,7 +45,7 @@ from .io.markups import MarkupsError, read_points, write_json_atomic
 from .io.nifti import BufferPool, read_image
 from .io.verse import CentroidError, Discovery, ScanRecord, find_scans, read_centroids
 from .landmarks import LETTERS, landmark_table
-from .scan import Scan, ScanError, finished, foreign_labels_note, join_scan, load_mask, load_scan, read_scan, settle
+from .scan import Scan, ScanError, finished, foreign_labels_note, join_scan, load_mask, read_scan, settle
 from .sample import SAMPLE_AXCODES, SAMPLE_SHAPE, WINDOW_HU, label_slices, make_sample, map_points, points_inside
 from .shards import (
     FORMAT_VERSION,
@@ -69,7 +69,6 @@ __all__ = [
     "finalize",
     "merge_parts",
     "load_mask",
-    "load_scan",
     "read_scan",
     "Scan",
     "ScanError",

@@ -26,15 +26,12 @@ __all__ = [
     "Scan",
     "ScanError",
     "read_scan",
-    "load_scan",
     "load_mask",
     "join_scan",
     "settle",
     "finished",
     "foreign_labels_note",
 ]
-
-
 
 
 def load_mask(path: Path, label_map: str, *, buffers: BufferPool | None = None, taken: list | None = None
@@ -164,12 +161,6 @@ def read_scan(ct_path: Path, mask_path: Path, label_map: str, *, buffers: Buffer
         if taken is not None:
             wait([mask_future])  # every buffer the mask thread took is listed before this returns
             taken.extend(mask_taken)
-
-
-def load_scan(ct_path: Path, mask_path: Path, label_map: str) -> tuple[Image, np.ndarray]:
-    """``(ct Image, mask)`` of :func:`read_scan` (no buffer pool). Raises :class:`ScanError`."""
-    scan = read_scan(ct_path, mask_path, label_map)
-    return scan.ct, scan.mask
 
 
 def foreign_labels_note(mask_path: Path, slices: dict, label_map: str) -> str | None:

@@ -110,9 +110,10 @@ def npy_header(array: np.ndarray) -> bytes:
 def write_npy_atomic(path: str | os.PathLike, array: np.ndarray) -> tuple[str, int]:
     """Write ``array`` as ``.npy`` under a temporary name, fsync, rename. Returns (sha256 of the file, bytes).
 
-    The bytes are those of ``np.save`` of the array in C order (a Fortran-ordered array is written as C). The checksum is taken from memory on a
-    second thread while the file is written and synced (hashlib releases the
-    GIL on large buffers), instead of reading the file back afterwards.
+    The bytes are those of ``np.save`` of the array in C order (a Fortran-ordered
+    array is written as C). The checksum is taken from memory on a second thread
+    while the file is written and synced (hashlib releases the GIL on large
+    buffers), instead of reading the file back afterwards.
     """
     array = np.require(array, requirements="C")  # keeps 0-d arrays 0-d, unlike ascontiguousarray
     if array.dtype.hasobject:

@@ -391,15 +391,7 @@ def _build_breakdown(src: Path, scans) -> dict:
     steps = {"read_ct_mask_label_boxes": "read_scan", "label_checks": "_check_landmarks",
              "crop_resample_window": "make_sample", "quantize": "quantize", "write_shard_fsync_sha256": "write_npy_atomic"}
     acc = {k: 0.0 for k in steps}
-
-    def owner(name):
-        obj, attr = B, name
-        if "." in name:
-            cls, attr = name.split(".")
-            obj = getattr(B, cls)
-        return obj, attr
-
-    saved = {name: getattr(*owner(name)) for name in steps.values()}
+    saved = {name: getattr(B, name) for name in steps.values()}
 
     def wrap(key, fn):
         @functools.wraps(fn)
@@ -412,7 +404,7 @@ def _build_breakdown(src: Path, scans) -> dict:
         return inner
 
     for key, name in steps.items():
-        setattr(*owner(name), wrap(key, saved[name]))
+        setattr(B, name, wrap(key, saved[name]))
     try:
         t0 = time.perf_counter()
         for r in scans:
@@ -420,7 +412,7 @@ def _build_breakdown(src: Path, scans) -> dict:
         total = time.perf_counter() - t0
     finally:
         for name, fn in saved.items():
-            setattr(*owner(name), fn)
+            setattr(B, name, fn)
     out = {k: 1e3 * v / len(scans) for k, v in acc.items()}
     out["other"] = 1e3 * total / len(scans) - sum(out.values())
     out["total"] = 1e3 * total / len(scans)

@@ -92,10 +92,11 @@ def pair_files(references: list[str], predicted: list[str]) -> tuple[list[tuple[
     if len(references) == 1 and len(predicted) == 1:
         return [(references[0], predicted[0])], None
     kr, kp = _scan_keys(references), _scan_keys(predicted)
-    unique = len(set(kr)) == len(kr) and len(set(kp)) == len(kp)
-    if unique and set(kr) & set(kp):
-        lonely_r = [r for r, k in zip(references, kr) if k not in set(kp)]
-        lonely_p = [p for p, k in zip(predicted, kp) if k not in set(kr)]
+    ids_r, ids_p = set(kr), set(kp)
+    unique = len(ids_r) == len(kr) and len(ids_p) == len(kp)
+    if unique and ids_r & ids_p:
+        lonely_r = [r for r, k in zip(references, kr) if k not in ids_p]
+        lonely_p = [p for p, k in zip(predicted, kp) if k not in ids_r]
         if lonely_r or lonely_p:
             parts = []
             if lonely_r:

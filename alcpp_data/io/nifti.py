@@ -34,8 +34,8 @@ try:
     # ISA-L's C gzip reader over an in-memory stream. Fed the whole compressed file, it inflates into
     # the array without taking the GIL between blocks: reading from a file object instead, it must
     # take the GIL for every 512 KiB block, and beside a busy Python thread (the build's other stage)
-    # each block waits for the interpreter's switch interval, which made the read 4.7x slower
-    # (bench/README.md, case "build"). Named with an underscore by python-isal but documented there.
+    # each block waits for the interpreter's switch interval: 1.78 s against 0.29 s for a 512x512x300 CT
+    # (bench/README.md, case "loading"). Named with an underscore by python-isal but documented there.
     from isal.isal_zlib import _GzipReader as _MemoryGzipReader
 except ImportError:  # pragma: no cover - older python-isal: the file-object path below
     _MemoryGzipReader = None
@@ -72,7 +72,7 @@ class BufferPool:
 
     A CT-sized array that is freed goes back to the kernel, and the next
     scan's array faults in and zeroes the same amount of fresh memory again:
-    about a third of the time of reading a 512x512x300 scan on these VMs
+    about a fifth of the time of reading a 512x512x300 scan on these VMs
     (``bench/README.md``, case ``build``). A build that reads scan after scan
     inflates into buffers from a pool instead. Thread-safe. The caller must not
     use an array read into a buffer after giving that buffer back.
@@ -209,15 +209,14 @@ def _read_fast(path: Path, proxy, buffers: "BufferPool | None" = None, taken: li
     else:
         arr = np.empty(count, dtype=dtype)
     buf = memoryview(arr).cast("B")
+    head = memoryview(bytearray(proxy.offset))  # header and extensions, read past
     if _MemoryGzipReader is not None:
         reader = _MemoryGzipReader(path.read_bytes())
-        skipped = _fill(reader, memoryview(bytearray(proxy.offset)))
-        got = _fill(reader, buf)
+        skipped, got = _fill(reader, head), _fill(reader, buf)
     else:
         opener = _igzip.open if _igzip is not None else gzip.open
         with opener(path, "rb") as fh:
-            skipped = _fill(fh, memoryview(bytearray(proxy.offset)))
-            got = _fill(fh, buf)
+            skipped, got = _fill(fh, head), _fill(fh, buf)
     if skipped < proxy.offset or got < len(buf):
         raise ImageReadError(
             f"{path}: truncated: header promises {count * dtype.itemsize} bytes of voxel data "
