@@ -4,7 +4,7 @@ Each requested vertebra is cropped, resampled and windowed by
 :func:`alcpp_data.sample.make_sample` with the dataset configuration stored in
 the checkpoint (margin, shape, window), the very call ``build`` makes, so the
 net sees a new scan exactly as it saw its training crops. The mask is read by
-:func:`alcpp_data.build.load_mask` (float masks rounded, foreign numbering
+:func:`alcpp_data.scan.load_mask` (float masks rounded, foreign numbering
 translated with ``label_map``). The net's heatmaps are decoded by
 :mod:`alcpp_data.decode` and mapped to RAS mm through each crop's
 ``affine_ras``.

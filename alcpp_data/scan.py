@@ -4,15 +4,13 @@
 two see the same voxels: the mask reordered onto the CT's array order when a
 tool wrote it in another one, foreign label numbering translated, float masks
 rounded (or refused when they are not label maps), and one :class:`ScanError`
-naming the file when something is wrong. The small Future helpers let the
-build's pipeline read a scan on one thread and build it on another.
+naming the file when something is wrong.
 """
 
 from __future__ import annotations
 
-from concurrent.futures import Future, ThreadPoolExecutor, wait
+from concurrent.futures import ThreadPoolExecutor, wait
 from dataclasses import dataclass
-from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -27,9 +25,6 @@ __all__ = [
     "ScanError",
     "read_scan",
     "load_mask",
-    "join_scan",
-    "settle",
-    "finished",
     "foreign_labels_note",
 ]
 
@@ -96,41 +91,6 @@ def _mask_and_boxes(path: Path, label_map: str, buffers: BufferPool | None, take
     return mask, affine, label_slices(mask)
 
 
-def settle(fut: Future, fn, *args) -> Future:
-    """Run ``fn(*args)`` on this thread and settle ``fut`` with its result or exception."""
-    try:
-        result = fn(*args)
-    except Exception as exc:  # handed to whoever asks for the result, as a pool would
-        fut.set_exception(exc)
-    else:
-        fut.set_result(result)
-    return fut
-
-
-def finished(fn, *args) -> Future:
-    """Run ``fn(*args)`` on this thread; its result or exception as a finished Future."""
-    return settle(Future(), fn, *args)
-
-
-def join_scan(ct_path: Path, mask_path: Path, ct_future: Future, mask_future: Future) -> Scan:
-    """The Scan from a CT read and a mask read (either may still be running): the CT's error first."""
-    try:
-        ct_img = ct_future.result()
-    except ImageReadError as exc:
-        raise ScanError(ct_path, _reason(exc)) from None
-    try:
-        mask, mask_aff, slices = mask_future.result()
-    except ImageReadError as exc:
-        raise ScanError(mask_path, _reason(exc)) from None
-    mismatch = grids_match(ct_img.affine_ras, ct_img.shape, mask_aff, mask.shape)
-    if mismatch:
-        same = reorder_onto_grid(mask, mask_aff, ct_img.affine_ras, ct_img.shape)
-        if same is None:
-            raise ScanError(mask_path, f"CT and mask grids differ ({mismatch}); CT is {ct_path}")
-        mask, slices = same, label_slices(same)
-    return Scan(ct=ct_img, mask=mask, slices=slices)
-
-
 def read_scan(ct_path: Path, mask_path: Path, label_map: str, *, buffers: BufferPool | None = None,
               taken: list | None = None) -> Scan:
     """Read a CT and its vertebra mask onto one voxel grid, with the mask's label boxes.
@@ -155,8 +115,21 @@ def read_scan(ct_path: Path, mask_path: Path, label_map: str, *, buffers: Buffer
     mask_future = pool.submit(_mask_and_boxes, mask_path, label_map, buffers, mask_taken)
     pool.shutdown(wait=False)  # the thread ends with its one job
     try:
-        ct_future = finished(partial(read_image, buffers=buffers, taken=taken), ct_path)
-        return join_scan(ct_path, mask_path, ct_future, mask_future)
+        try:
+            ct_img = read_image(ct_path, buffers=buffers, taken=taken)
+        except ImageReadError as exc:
+            raise ScanError(ct_path, _reason(exc)) from None
+        try:
+            mask, mask_aff, slices = mask_future.result()
+        except ImageReadError as exc:
+            raise ScanError(mask_path, _reason(exc)) from None
+        mismatch = grids_match(ct_img.affine_ras, ct_img.shape, mask_aff, mask.shape)
+        if mismatch:
+            same = reorder_onto_grid(mask, mask_aff, ct_img.affine_ras, ct_img.shape)
+            if same is None:
+                raise ScanError(mask_path, f"CT and mask grids differ ({mismatch}); CT is {ct_path}")
+            mask, slices = same, label_slices(same)
+        return Scan(ct=ct_img, mask=mask, slices=slices)
     finally:
         if taken is not None:
             wait([mask_future])  # every buffer the mask thread took is listed before this returns

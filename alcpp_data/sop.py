@@ -1529,7 +1529,7 @@ def _subject_from_name(path: Path) -> str | None:
 
 
 def _load_mask(path: Path, label_map: str):
-    from .build import load_mask  # the build's reader: float masks rounded, labels mapped to VerSe numbers
+    from .scan import load_mask  # the build's reader: float masks rounded, labels mapped to VerSe numbers
 
     return load_mask(path, label_map)
 

@@ -264,7 +264,7 @@ def test_read_scan_boxes_are_those_of_the_mask_on_the_ct_grid(tmp_path):
 
 def test_unexpected_error_while_reading_loses_only_that_scan(tmp_path, monkeypatch):
     """A bug raised on the mask-reading thread reaches the report as an 'unexpected error' for that scan only."""
-    import alcpp_data.build as b
+    import alcpp_data.scan as b
 
     root = tmp_path / "src"
     put(root, "sub-a", *good_scan(0))

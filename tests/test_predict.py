@@ -18,7 +18,8 @@ SHAPE = (16, 32, 32)
 @pytest.fixture(scope="module")
 def setup(tmp_path_factory):
     """One phantom subject, a dataset of it at 16x32x32, a checkpoint after 2 CPU steps."""
-    from alcpp_data.build import BuildConfig, build_dataset, load_mask
+    from alcpp_data.build import BuildConfig, build_dataset
+    from alcpp_data.scan import load_mask
     from alcpp_data.io.verse import find_scans
     from alcpp_data.sample import label_slices
     from alcpp_data.vertebrae import VERSE_NAMES, name_of, sort_key

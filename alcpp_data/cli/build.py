@@ -49,8 +49,7 @@ def register(sub) -> None:
     p.add_argument("src", help="VerSe tree, flat folder or scan-table CSV")
     p.add_argument("out", help="dataset folder to write (resumed when it holds the same configuration)")
     p.add_argument("--jobs", type=int, default=1,
-                   help="worker processes (default 1, which already uses two threads: one inflates the next scan "
-                   "while the other builds the current one)")
+                   help="worker processes (default 1; each reads a scan's mask on a second thread while it inflates the CT)")
     p.add_argument("--shape", default="72,128,128",
                    help="sample shape along S, P, L (default 72,128,128 as in the paper; smaller for quick experiments)")
     p.add_argument("--sigma", type=float, default=2.0, help="heatmap sigma in output voxels (default 2.0)")
