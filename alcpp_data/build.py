@@ -2,9 +2,15 @@
 
 :func:`build_dataset` finds the scans under SRC, processes each one
 (:func:`process_scan`: read CT and mask, check landmarks against the SOP,
-crop every vertebra with :func:`alcpp_data.sample.make_sample`, map A-G into
+crop every vertebra as :func:`alcpp_data.sample.make_sample` does, map A-G into
 its grid), writes one shard per scan plus a small record under ``.build/``,
 and finally writes ``index.parquet`` and ``manifest.json`` (:func:`finalize`).
+
+With cores to spare (``--jobs 1`` on a multi-core machine), a scan's CT is
+streamed: it inflates on a background thread while the mask is read, the
+checks run, and each vertebra is sampled as soon as the CT slabs it reads are
+in (:func:`alcpp_data.scan.read_scan` with ``stream_ct``). Worker processes that
+fill the cores read each scan whole instead.
 
 Guarantees:
 
@@ -13,7 +19,8 @@ Guarantees:
   it lists: a build killed at any moment and rerun ends with the same bytes
   as an uninterrupted build;
 * ``--jobs N`` gives byte-identical output to ``--jobs 1`` (each scan is
-  processed independently and the index is sorted);
+  processed independently and the index is sorted), and a streamed CT the
+  same output as one read whole;
 * a rerun with the same configuration reuses every scan whose record and
   inputs are unchanged;
 * one bad scan never stops the others: it is skipped with a one-line reason
@@ -30,7 +37,7 @@ import os
 import platform
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable, Sequence
@@ -45,7 +52,16 @@ from .io.nifti import BufferPool
 from .io.verse import CentroidError, Discovery, ScanRecord, find_scans, read_centroids
 from .landmarks import LETTERS, landmark_table
 from .scan import Scan, ScanError, foreign_labels_note, read_scan
-from .sample import SAMPLE_AXCODES, SAMPLE_SHAPE, WINDOW_HU, make_sample, map_points, points_inside
+from .sample import (
+    SAMPLE_AXCODES,
+    SAMPLE_SHAPE,
+    WINDOW_HU,
+    map_points,
+    plan_sample,
+    points_inside,
+    render_sample,
+    source_bounds,
+)
 from .shards import (
     FORMAT_VERSION,
     quantize,
@@ -216,24 +232,58 @@ def _check_landmarks(pf, ct, mask, affine, subject, cfg, slices) -> tuple[dict[s
     return blocking, all_f
 
 
-def _read_for(rec: ScanRecord, cfg: BuildConfig, buffers: BufferPool | None = None, taken: list | None = None
-              ) -> "Scan | ScanError | None":
-    """The scan's CT and mask, or the ScanError naming the bad file, or None when the scan has no mask."""
+def _read_for(rec: ScanRecord, cfg: BuildConfig, buffers: BufferPool | None = None, taken: list | None = None,
+              stream_ct: bool = False) -> "Scan | ScanError | None":
+    """The scan's CT and mask, or the ScanError naming the bad file, or None when the scan has no mask.
+
+    ``stream_ct``: the CT may still be inflating when this returns (see :func:`read_scan`).
+    """
     if rec.mask is None:
         return None
     try:
-        return read_scan(rec.ct, rec.mask, cfg.label_map, buffers=buffers, taken=taken)
+        return read_scan(rec.ct, rec.mask, cfg.label_map, buffers=buffers, taken=taken, stream_ct=stream_ct)
     except ScanError as exc:
         return exc
 
 
+def _build_samples(ct: np.ndarray, affine: np.ndarray, mask: np.ndarray, todo: Sequence[tuple[int, tuple]],
+                   cfg: BuildConfig, threads: int, ready: Callable[[int], None] | None = None
+                   ) -> list[tuple[np.ndarray, object, np.ndarray | None]]:
+    """For each ``(label, box slices)``: the sample's affine, its box, and its quantised image (None when
+    the CT is not finite there), in ``todo``'s order, built on up to ``threads`` threads.
+
+    ``ready(stop)`` blocks until the CT's slabs ``[..., :stop]`` are read (a CT still inflating): the
+    samples are then built in the order their voxels arrive, each as soon as its slabs are in.
+    """
+    plans = [plan_sample(mask, affine, label, margin_mm=cfg.margin_mm, shape=cfg.shape, slices=sl) for label, sl in todo]
+    stops = [int(np.clip(source_bounds(affine, p.affine_ras, p.shape)[1][2], 0, ct.shape[2])) for p in plans]
+
+    def one(i: int):
+        if ready is not None:
+            ready(stops[i])
+        s = render_sample(ct, affine, plans[i], window_hu=cfg.window_hu)
+        return plans[i].affine_ras, plans[i].box, (quantize(s.image) if np.all(np.isfinite(s.image)) else None)
+
+    order = sorted(range(len(plans)), key=stops.__getitem__)
+    out: list = [None] * len(plans)
+    if threads <= 1 or len(plans) <= 1:
+        for i in order:
+            out[i] = one(i)
+    else:
+        with ThreadPoolExecutor(max_workers=min(threads, len(plans)), thread_name_prefix="alcpp-sample") as pool:
+            for i, r in zip(order, pool.map(one, order)):
+                out[i] = r
+    return out
+
+
 def process_scan(
-    rec: ScanRecord, cfg: BuildConfig, src_root: Path, out_root: Path, *, scan: "Scan | ScanError | None" = None
+    rec: ScanRecord, cfg: BuildConfig, src_root: Path, out_root: Path, *, scan: "Scan | ScanError | None" = None,
+    threads: int = 1,
 ) -> dict:
     """Build every vertebra of one scan; write its shard(s); return its record (never raises for bad input).
 
     ``scan`` is the scan as already read by :func:`read_scan` (or the ScanError it raised); without it
-    the scan is read here.
+    the scan is read here. ``threads``: threads that build the scan's samples side by side.
     """
     t0 = time.perf_counter()
     record = {
@@ -301,42 +351,58 @@ def process_scan(
                         "mask label (is the direction header right?)"
                     )
 
-    samples, rows, heat = [], [], []
+    # Which vertebrae to build: the checks that need no sample come first, in vertebra order.
+    decided: list[dict | tuple] = []  # per vertebra: a skip, or what building it needs
     for name, label in sorted(present.items(), key=lambda kv: sort_key(kv[1])):
         if label in _NON_VERTEBRA:
-            skipped.append(_skip(rec, name, rec.mask, f"{_NON_VERTEBRA[label]}: landmarks A-G are not defined for it"))
+            decided.append(_skip(rec, name, rec.mask, f"{_NON_VERTEBRA[label]}: landmarks A-G are not defined for it"))
             continue
         box_slices = slices[label]
         partial = any(s.start == 0 or s.stop == n for s, n in zip(box_slices, mask.shape))
         if partial and not cfg.keep_partial:
-            skipped.append(_skip(rec, name, rec.mask, "vertebra touches the scan border (partial); use --keep-partial to keep it"))
+            decided.append(_skip(rec, name, rec.mask, "vertebra touches the scan border (partial); use --keep-partial to keep it"))
             continue
         points = table.get(name)
         has = points is not None and bool(np.all(np.isfinite(points)))
         blockers = scan_blockers + blocking.get(name, [])
         if blockers:
             rules = ", ".join(sorted({b["rule"] for b in blockers}))
-            skipped.append(_skip(rec, name, rec.landmarks, f"label check failed ({rules})", blockers))
+            decided.append(_skip(rec, name, rec.landmarks, f"label check failed ({rules})", blockers))
             continue
         if not has:
             if points is not None:
                 missing = [LETTERS[i] for i in range(7) if not np.all(np.isfinite(points[i]))]
                 reason = f"landmarks {', '.join(missing)} missing"
                 if not cfg.allow_unlabelled:
-                    skipped.append(_skip(rec, name, rec.landmarks, reason))
+                    decided.append(_skip(rec, name, rec.landmarks, reason))
                     continue
             elif not cfg.allow_unlabelled:
                 why = "no landmark file" if rec.landmarks is None else "no landmarks for this vertebra"
-                skipped.append(_skip(rec, name, rec.landmarks or rec.ct, f"{why}; use --allow-unlabelled to keep it"))
+                decided.append(_skip(rec, name, rec.landmarks or rec.ct, f"{why}; use --allow-unlabelled to keep it"))
                 continue
-        sample = make_sample(
-            ct, affine, mask, label, margin_mm=cfg.margin_mm, shape=cfg.shape, window_hu=cfg.window_hu, slices=box_slices
-        )
-        if not np.all(np.isfinite(sample.image)):
+        decided.append((name, label, box_slices, partial, points, has))
+
+    # The samples themselves, on ``threads`` threads (numpy releases the GIL in the resampling).
+    todo = [d for d in decided if isinstance(d, tuple)]
+    try:
+        built = iter(_build_samples(ct, affine, mask, [(d[1], d[2]) for d in todo], cfg, threads, scan.ct_ready))
+        scan.ct_ready()  # a CT cut short after the last vertebra is still refused, as when read whole
+    except ScanError as exc:  # the CT's voxels, read while the samples were built, are unreadable
+        return {**record, "rows": [], "skipped": [_skip(rec, None, exc.file, exc.reason)], "notes": [], "findings": [],
+                "files": {}}
+
+    samples, rows, heat = [], [], []
+    for d in decided:
+        if isinstance(d, dict):
+            skipped.append(d)
+            continue
+        name, label, box_slices, partial, points, has = d
+        sample_affine, box, image_q = next(built)
+        if image_q is None:
             skipped.append(_skip(rec, name, rec.ct, "the CT holds NaN or infinite values inside this vertebra's box"))
             continue
         if has:
-            ijk = map_points(points, sample.affine_ras)
+            ijk = map_points(points, sample_affine)
             inside = points_inside(ijk, cfg.shape)
             if not np.all(inside):
                 out_letters = ", ".join(LETTERS[i] for i in np.flatnonzero(~inside))
@@ -348,7 +414,7 @@ def process_scan(
         else:
             ijk = np.full((7, 3), np.nan)
             ras = np.full((7, 3), np.nan)
-        samples.append(quantize(sample.image))
+        samples.append(image_q)
         if cfg.heatmaps == "dense":
             heat.append(gaussian_heatmaps(ijk, cfg.shape, cfg.sigma, cfg.heatmap_norm))
         c = centroids.get(label)
@@ -362,10 +428,10 @@ def process_scan(
                 "has_landmarks": bool(has),
                 "landmarks_ijk": [float(v) for v in np.asarray(ijk).reshape(-1)],
                 "landmarks_ras_mm": [float(v) for v in ras.reshape(-1)],
-                "affine_ras": [float(v) for v in sample.affine_ras.reshape(-1)],
-                "spacing_mm": [float(v) for v in np.linalg.norm(sample.affine_ras[:3, :3], axis=0)],
-                "box_lo_ras_mm": [float(v) for v in sample.box.lo_ras_mm],
-                "box_hi_ras_mm": [float(v) for v in sample.box.hi_ras_mm],
+                "affine_ras": [float(v) for v in sample_affine.reshape(-1)],
+                "spacing_mm": [float(v) for v in np.linalg.norm(sample_affine[:3, :3], axis=0)],
+                "box_lo_ras_mm": [float(v) for v in box.lo_ras_mm],
+                "box_hi_ras_mm": [float(v) for v in box.hi_ras_mm],
                 "partial": bool(partial),
                 "centroid_ras_mm": [float(v) for v in (c if c is not None else np.full(3, np.nan))],
                 "source_ct": _rel(rec.ct, src_root),
@@ -448,20 +514,30 @@ def _reusable(out: Path, rec: ScanRecord, cfg_hash: str) -> dict | None:
     return record
 
 
-def _read_safe(args, buffers: BufferPool, taken: list) -> "Scan | ScanError | Exception | None":
+def _read_safe(args, buffers: BufferPool, taken: list, stream_ct: bool) -> "Scan | ScanError | Exception | None":
     rec, cfg = args[0], args[1]
     try:
-        return _read_for(rec, cfg, buffers, taken)
+        return _read_for(rec, cfg, buffers, taken, stream_ct=stream_ct)
     except Exception as exc:  # reported by _worker, like any other unexpected error
         return exc
 
 
-def _read_and_build(args, buffers: BufferPool) -> dict:
-    """Read one scan into ``buffers``, build it, write its record, and hand the buffers back."""
+def _read_and_build(args, buffers: BufferPool, threads: int = 1) -> dict:
+    """Read one scan into ``buffers``, build it, write its record, and hand the buffers back.
+
+    With ``threads`` > 1 (cores to spare), the CT inflates on a background thread while the mask is read
+    and the samples are built, ``threads`` at a time, as the CT's slabs arrive. With one, the scan is read
+    whole first: where worker processes already fill the cores, streaming only adds thread switching
+    (10 % slower at ``--jobs 2`` on 2 cores, bench/README.md).
+    """
     taken: list = []
+    scan = None
     try:
-        return _worker(args, _read_safe(args, buffers, taken))
+        scan = _read_safe(args, buffers, taken, stream_ct=threads > 1)
+        return _worker(args, scan, threads)
     finally:
+        if isinstance(scan, Scan):
+            scan.close()  # the CT's reader may still be writing into a buffer
         for buf in taken:
             buffers.give(buf)
 
@@ -469,21 +545,21 @@ def _read_and_build(args, buffers: BufferPool) -> dict:
 _PROCESS_BUFFERS: BufferPool | None = None  # a worker process's pool, kept from one scan to the next
 
 
-def _pooled_worker(args) -> dict:
+def _pooled_worker(args, threads: int = 1) -> dict:
     """A worker process's task: :func:`_read_and_build` with this process's buffer pool."""
     global _PROCESS_BUFFERS
     if _PROCESS_BUFFERS is None:
         _PROCESS_BUFFERS = BufferPool()
-    return _read_and_build(args, _PROCESS_BUFFERS)
+    return _read_and_build(args, _PROCESS_BUFFERS, threads)
 
 
-def _worker(args, scan: "Scan | ScanError | Exception | None") -> dict:
+def _worker(args, scan: "Scan | ScanError | Exception | None", threads: int = 1) -> dict:
     """Build one scan already read (or the error reading it raised) and write its record; never raises."""
     rec, cfg, src_root, out_root = args
     try:
         if isinstance(scan, Exception) and not isinstance(scan, ScanError):
             raise scan
-        record = process_scan(rec, cfg, src_root, out_root, scan=scan)
+        record = process_scan(rec, cfg, src_root, out_root, scan=scan, threads=threads)
     except Exception as exc:  # a bug or an unforeseen input must not take the other scans down
         record = {
             "scan_id": rec.scan_id, "subject": rec.subject, "config_hash": cfg.digest(), "inputs": {},
@@ -501,6 +577,15 @@ def _worker(args, scan: "Scan | ScanError | Exception | None") -> dict:
     return record
 
 
+def _sample_threads(workers: int) -> int:
+    """Threads each worker builds a scan's samples with: the cores the workers leave idle, at most 4."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not Linux
+        cores = os.cpu_count() or 1
+    return max(1, min(4, cores // max(1, workers)))
+
+
 def _run_scans(args: list, jobs: int, done: Callable[[dict], None]) -> None:
     """Build every scan of ``args``: one after another in this process, or in ``jobs`` worker processes.
 
@@ -508,15 +593,17 @@ def _run_scans(args: list, jobs: int, done: Callable[[dict], None]) -> None:
     A two-thread pipeline (inflating scan N+1 while building scan N) was tried and measured no faster
     here: 1.51x the decode floor against 1.39x for this loop, median of 8 interleaved rounds.
     """
-    if jobs == 1 or len(args) <= 1:
+    workers = min(jobs, len(args))
+    threads = _sample_threads(workers)
+    if workers <= 1:
         buffers = BufferPool()
         for a in args:
-            done(_read_and_build(a, buffers))
+            done(_read_and_build(a, buffers, threads))
         return
     import multiprocessing as mp
 
-    with ProcessPoolExecutor(max_workers=min(jobs, len(args)), mp_context=mp.get_context("fork")) as pool:
-        futures = [pool.submit(_pooled_worker, a) for a in args]
+    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("fork")) as pool:
+        futures = [pool.submit(_pooled_worker, a, threads) for a in args]
         for fut in as_completed(futures):
             done(fut.result())
 

@@ -42,10 +42,14 @@ __all__ = [
     "label_slices",
     "vertebra_box",
     "sample_affine",
+    "source_bounds",
     "resample",
     "window",
     "map_points",
     "points_inside",
+    "SamplePlan",
+    "plan_sample",
+    "render_sample",
     "make_sample",
 ]
 
@@ -193,6 +197,29 @@ def _source_block(src: np.ndarray, lo: np.ndarray, hi: np.ndarray, cval: float) 
     return out
 
 
+def source_bounds(affine_src_ras: np.ndarray, affine_out_ras: np.ndarray, shape_out: Sequence[int]
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """The block of source voxels that :func:`resample` reads for an output grid.
+
+    Parameters
+    ----------
+    affine_src_ras, affine_out_ras : (4, 4) index -> RAS mm of source and output
+    shape_out : output shape
+
+    Returns
+    -------
+    lo, hi : (3,) int64 source array indices, in the source's array axis order; the block is
+        ``lo <= ijk < hi`` (it may reach past the array, where air is assumed). One voxel of
+        padding on each side keeps every interpolation stencil inside it.
+    """
+    m = index_map(affine_src_ras, affine_out_ras)
+    corners = np.array(list(product(*[(0.0, s - 1.0) for s in shape_out])))
+    src_corners = corners @ m[:3, :3].T + m[:3, 3]
+    lo = np.floor(src_corners.min(axis=0)).astype(np.int64) - 1
+    hi = np.floor(src_corners.max(axis=0)).astype(np.int64) + 3
+    return lo, hi
+
+
 def resample(
     src: np.ndarray,
     affine_src_ras: np.ndarray,
@@ -226,11 +253,7 @@ def resample(
         affine_src_ras = np.asarray(affine_src_ras, dtype=np.float64)[:, [2, 1, 0, 3]]
     m = index_map(affine_src_ras, affine_out_ras)
     lin, off = m[:3, :3], m[:3, 3]
-    corners = np.array(list(product(*[(0.0, s - 1.0) for s in shape_out])))
-    src_corners = corners @ lin.T + off
-    # One voxel of padding each side keeps every interpolation stencil inside the block.
-    lo = np.floor(src_corners.min(axis=0)).astype(np.int64) - 1
-    hi = np.floor(src_corners.max(axis=0)).astype(np.int64) + 3
+    lo, hi = source_bounds(affine_src_ras, affine_out_ras, shape_out)
     block = _source_block(src, lo, hi, cval)
     off_block = off - lo
     perm_diag = signed_permutation(lin) if method in ("auto", "separable") else None
@@ -285,6 +308,40 @@ def points_inside(points_ijk: np.ndarray, shape: Sequence[int]) -> np.ndarray:
     return np.all((p >= -0.5) & (p <= n - 0.5), axis=-1)
 
 
+@dataclass(frozen=True)
+class SamplePlan:
+    """Where one vertebra's sample lies: its box and the output grid tiling it (no voxels read yet)."""
+
+    box: VertebraBox
+    affine_ras: np.ndarray
+    shape: tuple[int, int, int]
+
+
+def plan_sample(
+    mask: np.ndarray,
+    affine_ras: np.ndarray,
+    label: int,
+    *,
+    margin_mm: float,
+    shape: Sequence[int] = SAMPLE_SHAPE,
+    slices: tuple[slice, slice, slice] | None = None,
+) -> SamplePlan:
+    """The box and output grid of one vertebra (steps 1-2 of :func:`make_sample`), from its mask alone."""
+    box = vertebra_box(mask, affine_ras, label, margin_mm, slices)
+    shape = tuple(int(s) for s in shape)
+    return SamplePlan(box=box, affine_ras=sample_affine(box, shape), shape=shape)  # type: ignore[arg-type]
+
+
+def render_sample(ct: np.ndarray, affine_ras: np.ndarray, plan: SamplePlan, *,
+                  window_hu: tuple[float, float] = WINDOW_HU) -> Sample:
+    """Resample and window the CT onto a plan's grid (steps 3-4 of :func:`make_sample`).
+
+    Reads only the CT voxels in :func:`source_bounds` of the plan's grid.
+    """
+    hu = resample(ct, affine_ras, plan.affine_ras, plan.shape)
+    return Sample(image=window(hu, *window_hu), affine_ras=plan.affine_ras, box=plan.box)
+
+
 def make_sample(
     ct: np.ndarray,
     affine_ras: np.ndarray,
@@ -296,7 +353,7 @@ def make_sample(
     window_hu: tuple[float, float] = WINDOW_HU,
     slices: tuple[slice, slice, slice] | None = None,
 ) -> Sample:
-    """Crop, resample and window one vertebra.
+    """Crop, resample and window one vertebra (:func:`plan_sample` then :func:`render_sample`).
 
     Parameters
     ----------
@@ -315,7 +372,5 @@ def make_sample(
     """
     if ct.shape != mask.shape:
         raise ValueError(f"CT shape {ct.shape} differs from mask shape {mask.shape}")
-    box = vertebra_box(mask, affine_ras, label, margin_mm, slices)
-    aff = sample_affine(box, shape)
-    hu = resample(ct, affine_ras, aff, shape)
-    return Sample(image=window(hu, *window_hu), affine_ras=aff, box=box)
+    plan = plan_sample(mask, affine_ras, label, margin_mm=margin_mm, shape=shape, slices=slices)
+    return render_sample(ct, affine_ras, plan, window_hu=window_hu)

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from .geometry import grids_match, reorder_onto_grid
-from .io.nifti import BufferPool, Image, ImageReadError, read_image
+from .io.nifti import BufferPool, Image, ImageRead, ImageReadError, read_image
 from .sample import label_slices
 from .vertebrae import VERSE_NAMES, relabel
 
@@ -80,6 +80,24 @@ class Scan:
     ct: Image
     mask: np.ndarray
     slices: dict[int, tuple[slice, slice, slice]]
+    ct_reading: ImageRead | None = None  # set while the CT may still be inflating (``read_scan(stream_ct=True)``)
+
+    def ct_ready(self, stop: int | None = None) -> None:
+        """Block until the CT's slabs ``[..., :stop]`` (all when None) hold their voxels.
+
+        Raises :class:`ScanError` naming the CT when its voxels turn out unreadable.
+        """
+        if self.ct_reading is None:
+            return
+        try:
+            self.ct_reading.wait(stop)
+        except ImageReadError as exc:
+            raise ScanError(self.ct_reading.path, _reason(exc)) from None
+
+    def close(self) -> None:
+        """Wait until nothing writes into the scan's buffers any more (the CT's reader has ended)."""
+        if self.ct_reading is not None:
+            self.ct_reading.join()
 
 
 def _reason(exc: ImageReadError) -> str:
@@ -91,8 +109,25 @@ def _mask_and_boxes(path: Path, label_map: str, buffers: BufferPool | None, take
     return mask, affine, label_slices(mask)
 
 
+def _onto_ct_grid(ct_img: Image, ct_path: Path, mask: np.ndarray, mask_aff: np.ndarray, mask_path: Path, slices: dict,
+                  before_refusal=None) -> tuple[np.ndarray, dict]:
+    """The mask and its label boxes on the CT's grid (reordered when only the axis order differs).
+
+    Raises ScanError naming the mask when the grids differ otherwise; ``before_refusal()`` runs first.
+    """
+    mismatch = grids_match(ct_img.affine_ras, ct_img.shape, mask_aff, mask.shape)
+    if not mismatch:
+        return mask, slices
+    same = reorder_onto_grid(mask, mask_aff, ct_img.affine_ras, ct_img.shape)
+    if same is None:
+        if before_refusal is not None:
+            before_refusal()
+        raise ScanError(mask_path, f"CT and mask grids differ ({mismatch}); CT is {ct_path}")
+    return same, label_slices(same)
+
+
 def read_scan(ct_path: Path, mask_path: Path, label_map: str, *, buffers: BufferPool | None = None,
-              taken: list | None = None) -> Scan:
+              taken: list | None = None, stream_ct: bool = False) -> Scan:
     """Read a CT and its vertebra mask onto one voxel grid, with the mask's label boxes.
 
     The mask is read and its label boxes found on a second thread while this
@@ -105,11 +140,17 @@ def read_scan(ct_path: Path, mask_path: Path, label_map: str, *, buffers: Buffer
     ``buffers``/``taken``: inflate into buffers of this pool and list them in ``taken``, for the caller
     to give back when done with the scan (:class:`alcpp_data.io.nifti.BufferPool`).
 
+    ``stream_ct``: return as soon as the mask and its boxes are ready, with the CT still inflating on
+    a background thread (:class:`alcpp_data.io.nifti.ImageRead`); the caller waits for the slabs it
+    needs with :meth:`Scan.ct_ready`, and calls :meth:`Scan.close` before giving the buffers back.
+
     Raises
     ------
     ScanError naming the unreadable file (the CT when both are), or the mask when the grids differ.
     """
     ct_path, mask_path = Path(ct_path), Path(mask_path)
+    if stream_ct:
+        return _read_streaming(ct_path, mask_path, label_map, buffers, taken)
     mask_taken: list = []
     pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="alcpp-read-mask")
     mask_future = pool.submit(_mask_and_boxes, mask_path, label_map, buffers, mask_taken)
@@ -123,17 +164,45 @@ def read_scan(ct_path: Path, mask_path: Path, label_map: str, *, buffers: Buffer
             mask, mask_aff, slices = mask_future.result()
         except ImageReadError as exc:
             raise ScanError(mask_path, _reason(exc)) from None
-        mismatch = grids_match(ct_img.affine_ras, ct_img.shape, mask_aff, mask.shape)
-        if mismatch:
-            same = reorder_onto_grid(mask, mask_aff, ct_img.affine_ras, ct_img.shape)
-            if same is None:
-                raise ScanError(mask_path, f"CT and mask grids differ ({mismatch}); CT is {ct_path}")
-            mask, slices = same, label_slices(same)
+        mask, slices = _onto_ct_grid(ct_img, ct_path, mask, mask_aff, mask_path, slices)
         return Scan(ct=ct_img, mask=mask, slices=slices)
     finally:
         if taken is not None:
             wait([mask_future])  # every buffer the mask thread took is listed before this returns
             taken.extend(mask_taken)
+
+
+def _read_streaming(ct_path: Path, mask_path: Path, label_map: str, buffers: BufferPool | None,
+                    taken: list | None) -> Scan:
+    """:func:`read_scan` with the CT inflating on a background thread while this one reads the mask."""
+    try:
+        reading = ImageRead(ct_path, buffers=buffers, taken=taken)
+    except ImageReadError as exc:
+        raise ScanError(ct_path, _reason(exc)) from None
+    try:
+        try:
+            mask, mask_aff, slices = _mask_and_boxes(mask_path, label_map, buffers, taken)
+        except ImageReadError as exc:
+            try:
+                reading.wait()  # the CT is named first when both files are unreadable
+            except ImageReadError as ct_exc:
+                raise ScanError(ct_path, _reason(ct_exc)) from None
+            raise ScanError(mask_path, _reason(exc)) from None
+        try:
+            ct_img = reading.wait(0 if reading.streamed else None)  # streamed: the grid, voxels still coming
+        except ImageReadError as exc:
+            raise ScanError(ct_path, _reason(exc)) from None
+        def ct_whole() -> None:  # a CT whose voxels do not fill its own header is named before the mask
+            try:
+                reading.wait()
+            except ImageReadError as exc:
+                raise ScanError(ct_path, _reason(exc)) from None
+
+        mask, slices = _onto_ct_grid(ct_img, ct_path, mask, mask_aff, mask_path, slices, before_refusal=ct_whole)
+    except BaseException:
+        reading.join()  # nothing may write into the caller's buffers once this raises
+        raise
+    return Scan(ct=ct_img, mask=mask, slices=slices, ct_reading=reading if reading.streamed else None)
 
 
 def foreign_labels_note(mask_path: Path, slices: dict, label_map: str) -> str | None:

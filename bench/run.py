@@ -345,9 +345,14 @@ def realistic_cohort(root: Path, n: int = 3) -> Path:
     if root.exists():
         shutil.rmtree(root)
     shape = (512, 512, 300)
+    seed = 99
     for i in range(n):
-        ph = synth.make_phantom(100 + i, axcodes="LPS", spacing=(0.7, 0.7, 1.0), oblique_deg=0.0,
-                                levels=("T11", "T12", "L1", "L2", "L3", "L4", "L5"))
+        while True:  # the next seed whose phantom fits the field of view
+            seed += 1
+            ph = synth.make_phantom(seed, axcodes="LPS", spacing=(0.7, 0.7, 1.0), oblique_deg=0.0,
+                                    levels=("T11", "T12", "L1", "L2", "L3", "L4", "L5"))
+            if all(s <= B for s, B in zip(ph.ct.shape, shape)):
+                break
         rng = np.random.default_rng(i)
         big = np.full(shape, -1024, dtype=np.int16)
         yy, xx = np.mgrid[: shape[0], : shape[1]]
@@ -355,8 +360,6 @@ def realistic_cohort(root: Path, n: int = 3) -> Path:
         tissue = rng.normal(40, 20, size=(shape[0], shape[1], 1)).astype(np.float32)
         big[body] = np.rint(tissue[body]).astype(np.int16)
         off = [(B - s) // 2 for B, s in zip(shape, ph.ct.shape)]
-        if any(o < 0 for o in off):
-            raise RuntimeError(f"phantom {ph.ct.shape} does not fit {shape}")
         sl = tuple(slice(o, o + s) for o, s in zip(off, ph.ct.shape))
         big[sl] = ph.ct
         mask = np.zeros(shape, dtype=np.uint8)
@@ -365,7 +368,7 @@ def realistic_cohort(root: Path, n: int = 3) -> Path:
         aff[:3, 3] = index_to_world(-np.asarray(off, dtype=float), ph.affine_ras)
         big_ph = synth.Phantom(ct=big, mask=mask, affine_ras=aff, landmarks_ras_mm=ph.landmarks_ras_mm,
                                centroids_ras_mm=ph.centroids_ras_mm, partial=ph.partial, levels=ph.levels)
-        spec = synth.SubjectSpec(subject=f"bench{i:02d}", seed=100 + i, options={"spacing": (0.7, 0.7, 1.0), "axcodes": "LPS"})
+        spec = synth.SubjectSpec(subject=f"bench{i:02d}", seed=seed, options={"spacing": (0.7, 0.7, 1.0), "axcodes": "LPS"})
         synth.write_subject(root, spec, big_ph)
     (root / "done").write_text("ok")
     return root
@@ -379,8 +382,11 @@ def _read_pair(paths) -> None:
 
 
 def _build_breakdown(src: Path, scans) -> dict:
-    """Where one build's wall time goes (ms per scan), by wrapping the steps process_scan calls.
+    """Where one scan's work goes (ms per scan), by wrapping the steps process_scan calls.
 
+    The steps run one after another here (the scan read whole by ``read_scan``, one sample thread), so
+    this shows what each step costs, not how the build overlaps them: there the CT inflates on a
+    background thread while the mask is read and the samples are built as its slabs arrive.
     "read_ct_mask_label_boxes" is ``read_scan``: the CT inflating on the calling thread while the mask is
     read and its label boxes found on a second one.
     """
@@ -388,8 +394,8 @@ def _build_breakdown(src: Path, scans) -> dict:
 
     import alcpp_data.build as B
 
-    steps = {"read_ct_mask_label_boxes": "read_scan", "label_checks": "_check_landmarks",
-             "crop_resample_window": "make_sample", "quantize": "quantize", "write_shard_fsync_sha256": "write_npy_atomic"}
+    steps = {"read_ct_mask_label_boxes": "read_scan", "label_checks": "_check_landmarks", "box_and_grid": "plan_sample",
+             "crop_resample_window": "render_sample", "quantize": "quantize", "write_shard_fsync_sha256": "write_npy_atomic"}
     acc = {k: 0.0 for k in steps}
     saved = {name: getattr(B, name) for name in steps.values()}
 
@@ -425,7 +431,7 @@ def case_build(quick: bool) -> list[dict]:
     from alcpp_data.io.nifti import BufferPool, read_image
     from alcpp_data.io.verse import find_scans
 
-    n_scans = 2 if quick else 4
+    n_scans = 2 if quick else 8  # enough for two workers to reach their steady state (buffers reused)
     src = realistic_cohort(WORK / f"cohort{n_scans}", n=n_scans)
     scans = find_scans(src).scans
 
@@ -489,8 +495,10 @@ def case_build(quick: bool) -> list[dict]:
     out.append(row("build per scan, --jobs 2 (wall clock / scans)", per_scan[2], jobs1_in_scaling, "the same build at --jobs 1",
                    scans=n, speedup_jobs2_over_jobs1=paired_ratio(scaling[1], scaling[2]),
                    decode_floor_speedup_2_processes=paired_ratio(scaling["floor"], scaling["floor2"]),
+                   ratio_jobs2_over_floor_2_processes=paired_ratio(scaling[2], scaling["floor2"]),
                    cpu_s_per_scan_jobs1=jobs1_in_scaling["cpu_median_s"], cpu_s_per_scan_jobs2=per_scan[2]["cpu_median_s"],
                    cores_busy_jobs1=jobs1_in_scaling["cpu_median_s"] / jobs1_in_scaling["median_s"],
+                   cores_busy_jobs2=per_scan[2]["cpu_median_s"] / per_scan[2]["median_s"],
                    shards_written=samples))
     return out
 

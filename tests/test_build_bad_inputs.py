@@ -224,8 +224,9 @@ def test_other_config_in_out_is_refused(tmp_path):
     assert read_manifest(out)["config"]["sigma"] == 3.0
 
 
-def test_read_scan_names_the_ct_when_ct_and_mask_are_both_bad(tmp_path):
-    """The mask is read on a second thread: its error must not hide the CT's, nor the CT's be lost."""
+@pytest.mark.parametrize("stream_ct", [False, True])
+def test_read_scan_names_the_ct_when_ct_and_mask_are_both_bad(tmp_path, stream_ct):
+    """CT and mask are read on two threads: the mask's error must not hide the CT's, nor the CT's be lost."""
     from alcpp_data.build import ScanError, read_scan
 
     ct, mask = good_scan()
@@ -235,15 +236,16 @@ def test_read_scan_names_the_ct_when_ct_and_mask_are_both_bad(tmp_path):
     ct_path.write_bytes(ct_path.read_bytes()[:3000])
     mask_path = tmp_path / "01_training" / "derivatives" / "sub-both" / "sub-both_seg-vert_msk.nii.gz"
     with pytest.raises(ScanError) as info:
-        read_scan(ct_path, mask_path, "verse")
+        read_scan(ct_path, mask_path, "verse", stream_ct=stream_ct)
     assert info.value.file == ct_path and "truncated" in info.value.reason
     write_image(ct_path, ct, AFF)  # a good CT: now the mask is the one named
     with pytest.raises(ScanError) as info:
-        read_scan(ct_path, mask_path, "verse")
+        read_scan(ct_path, mask_path, "verse", stream_ct=stream_ct)
     assert info.value.file == mask_path and "non-integer" in info.value.reason
 
 
-def test_read_scan_boxes_are_those_of_the_mask_on_the_ct_grid(tmp_path):
+@pytest.mark.parametrize("stream_ct", [False, True])
+def test_read_scan_boxes_are_those_of_the_mask_on_the_ct_grid(tmp_path, stream_ct):
     """A mask stored in another axis order is put onto the CT's grid, and its label boxes follow it."""
     from alcpp_data.build import read_scan
     from alcpp_data.sample import label_slices
@@ -257,9 +259,58 @@ def test_read_scan_boxes_are_those_of_the_mask_on_the_ct_grid(tmp_path):
     aff[:3, 1] = -AFF[:3, 1]
     mask_path = tmp_path / "m.nii.gz"
     write_image(mask_path, perm, aff)
-    scan = read_scan(ct_path, mask_path, "verse")
-    assert np.array_equal(scan.mask, mask)
+    scan = read_scan(ct_path, mask_path, "verse", stream_ct=stream_ct)
+    scan.ct_ready()
+    assert np.array_equal(scan.mask, mask) and np.array_equal(scan.ct.array, ct)
     assert scan.slices == label_slices(mask) and set(scan.slices) == {20, 21}
+    scan.close()
+
+
+def _threads(monkeypatch, n):
+    import alcpp_data.build as b
+
+    monkeypatch.setattr(b, "_sample_threads", lambda workers: n)
+
+
+def test_streamed_and_whole_reads_build_the_same_dataset(corpus, tmp_path, monkeypatch):
+    """With cores to spare the build samples the CT while it inflates; the dataset is the same, bad scans included."""
+    import alcpp_data.build as b
+
+    root, _, _ = corpus
+    outs = {}
+    for n in (1, 2):  # one thread: the scan read whole; two: the CT streamed
+        _threads(monkeypatch, n)
+        streamed = []
+        real = b._read_for
+        monkeypatch.setattr(b, "_read_for", lambda *a, **k: (streamed.append(k.get("stream_ct")), real(*a, **k))[1])
+        outs[n] = tmp_path / f"t{n}"
+        build_dataset(root, outs[n], BuildConfig(allow_unlabelled=True), progress=False, log=lambda m: None)
+        assert set(streamed) == {n > 1}
+        monkeypatch.setattr(b, "_read_for", real)
+    a, z = read_manifest(outs[1]), read_manifest(outs[2])
+    assert sorted(map(str, a["skipped"])) == sorted(map(str, z["skipped"])) and a["notes"] == z["notes"]
+    ia, iz = read_index(outs[1]), read_index(outs[2])
+    assert list(ia["sample_id"]) == list(iz["sample_id"])
+    for rel in sorted({r for r in ia["shard"]}):
+        assert np.array_equal(np.load(outs[1] / rel), np.load(outs[2] / rel)), rel
+
+
+def test_ct_cut_after_the_last_vertebra_is_still_refused_when_streamed(tmp_path, monkeypatch):
+    """Every sample can be built before the cut shows: the scan is refused all the same, naming the CT."""
+    _threads(monkeypatch, 2)
+    shape = (40, 40, 120)
+    rng = np.random.default_rng(5)
+    ct = np.rint(rng.normal(40, 400, size=shape)).astype(np.int16)  # noise: the stream's bytes track the slabs
+    mask = np.zeros(shape, np.uint8)
+    mask[10:30, 8:20, 4:12] = 20  # all within the first slabs
+    root = tmp_path / "src"
+    p = put(root, "sub-late", ct, mask)
+    put(root, "sub-ok", *good_scan(1))
+    p.write_bytes(p.read_bytes()[: int(p.stat().st_size * 0.9)])
+    report = build_dataset(root, tmp_path / "out", BuildConfig(allow_unlabelled=True), progress=False, log=lambda m: None)
+    assert set(read_index(tmp_path / "out")["scan_id"]) == {"sub-ok"}
+    late = [s for s in report.skipped if s["scan_id"] == "sub-late"]
+    assert len(late) == 1 and late[0]["file"].endswith("sub-late_ct.nii.gz") and "truncated" in late[0]["reason"]
 
 
 def test_unexpected_error_while_reading_loses_only_that_scan(tmp_path, monkeypatch):

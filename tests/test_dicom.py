@@ -240,6 +240,18 @@ def test_one_file_of_the_series_reads_the_whole_series(series):
     np.testing.assert_array_equal(img.array, series["volume"])
 
 
+def test_a_series_read_in_the_background_is_read_whole(series):
+    """The build reads CTs on a background thread; a DICOM series there comes whole, as read_image gives it."""
+    from alcpp_data.io.nifti import ImageRead
+
+    reading = ImageRead(series["folder"])
+    assert not reading.streamed
+    img = reading.wait(1)
+    np.testing.assert_array_equal(img.array, series["volume"])
+    np.testing.assert_array_equal(img.affine_ras, read_image(series["folder"]).affine_ras)
+    reading.join()
+
+
 def test_simpleitk_nifti_of_the_series_gives_the_same_world_coordinates(series, tmp_path):
     """ITK's NIfTI writer and nibabel's reader agree with the DICOM reader on every voxel's world position."""
     reader = sitk.ImageSeriesReader()

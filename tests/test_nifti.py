@@ -123,6 +123,10 @@ def test_both_inflaters_and_pooled_buffers_give_get_fdata_values(tmp_path, monke
             assert np.array_equal(a, nib.load(str(p)).get_fdata())
         for b in taken:
             pool.give(b)
+    stale = nifti.BufferPool()
+    for _ in range(2):  # buffers larger than the file and its voxels, full of leftover bytes
+        stale.give(np.full(1 << 16, 0xFF, dtype=np.uint8))
+    assert np.array_equal(read_image(small, buffers=stale, taken=[]).array, nib.load(str(small)).get_fdata())
     truncated = tmp_path / "cut.nii.gz"
     truncated.write_bytes(big.read_bytes()[:1500])
     with pytest.raises(ImageReadError, match="truncated"):
@@ -154,3 +158,83 @@ def test_multi_member_gzip_reads_like_nibabel(tmp_path):
     img = read_image(multi)
     assert np.array_equal(img.array, nib.load(str(multi)).get_fdata())
     assert np.array_equal(img.array, data)
+
+
+# ----------------------------------------------------------------------------- reading in the background
+
+
+def _ramp_ct(shape=(24, 20, 70), seed=3):
+    rng = np.random.default_rng(seed)
+    return rng.integers(-1024, 3000, size=shape).astype(np.int16)
+
+
+def test_image_read_streams_slabs_in_order_and_ends_equal_to_nibabel(tmp_path, monkeypatch):
+    """While a .nii.gz inflates, wait(k) hands out the array once slabs [..., :k] hold their final voxels."""
+    import threading
+
+    import alcpp_data.io.nifti as nifti
+
+    data = _ramp_ct()
+    path = _save(tmp_path, "ct.nii.gz", data)
+    ref = nib.load(str(path)).get_fdata()
+    # Hold the inflater after its first published chunk, so the test sees a half-read array.
+    published, release = threading.Event(), threading.Event()
+    real = nifti._inflate_voxels
+
+    def slow(path, proxy, arr, buffers=None, progress=None, chunk=0):
+        def held(n):
+            progress(n)
+            published.set()
+            release.wait(10)
+        return real(path, proxy, arr, buffers, held if progress else None, chunk)
+
+    monkeypatch.setattr(nifti, "_inflate_voxels", slow)
+    pool, taken = nifti.BufferPool(), []
+    pool.give(np.full(data.nbytes, 0x7F, dtype=np.uint8))  # leftovers where no voxel has come yet
+    reading = nifti.ImageRead(path, buffers=pool, taken=taken, slab_chunk=8)
+    assert reading.streamed and len(taken) == 1  # the voxel buffer is listed at once, before any voxel
+    assert published.wait(10)
+    img = reading.wait(8)
+    assert img.shape == data.shape
+    assert np.array_equal(img.array[..., :8], ref[..., :8])
+    assert not np.array_equal(img.array[..., -8:], ref[..., -8:])  # the rest has not been read yet
+    release.set()
+    img = reading.wait()
+    assert np.array_equal(img.array, ref)
+    reading.join()
+
+
+@pytest.mark.parametrize("case", ["scaled", "big-endian", "uncompressed"])
+def test_image_read_of_other_files_is_whole_and_equal_to_nibabel(tmp_path, case):
+    from alcpp_data.io.nifti import ImageRead
+
+    data = _ramp_ct((9, 8, 12))
+    if case == "scaled":
+        path = _save(tmp_path, "s.nii.gz", data, slope=0.5, inter=-3.0)
+    elif case == "big-endian":
+        hdr = nib.Nifti1Image(data, np.eye(4)).header.as_byteswapped(">")
+        path = tmp_path / "b.nii.gz"
+        nib.save(nib.Nifti1Image(data.astype(">i2"), np.eye(4), header=hdr), str(path))
+    else:
+        path = _save(tmp_path, "u.nii", data)
+    reading = ImageRead(path)
+    assert not reading.streamed
+    assert np.array_equal(reading.wait(1).array, nib.load(str(path)).get_fdata())
+
+
+def test_image_read_of_a_cut_or_bad_file_names_it(tmp_path):
+    from alcpp_data.io.nifti import ImageRead
+
+    path = _save(tmp_path, "cut.nii.gz", _ramp_ct())
+    path.write_bytes(path.read_bytes()[: int(path.stat().st_size * 0.6)])
+    reading = ImageRead(path)  # the header is whole: the damage shows once the voxels are read
+    for _ in range(2):  # asking again gives the same error
+        with pytest.raises(ImageReadError, match=r"cut\.nii\.gz: truncated"):
+            reading.wait()
+    with pytest.raises(ImageReadError, match="truncated"):
+        reading.wait(70)  # past the cut: never satisfied, so the error
+    reading.join()
+    junk = tmp_path / "junk.nii.gz"
+    junk.write_bytes(gzip.compress(b"not a nifti header" * 30))
+    with pytest.raises(ImageReadError, match=r"junk\.nii\.gz: not a readable NIfTI"):
+        ImageRead(junk)  # a bad header is refused at once, before any thread starts

@@ -11,9 +11,12 @@ from alcpp_data.sample import (
     label_slices,
     make_sample,
     map_points,
+    plan_sample,
     points_inside,
+    render_sample,
     resample,
     sample_affine,
+    source_bounds,
     vertebra_box,
     window,
 )
@@ -248,3 +251,23 @@ def test_map_points_round_trip_and_inside():
     assert points_inside(ijk, (72, 128, 128)).all()
     assert np.abs(g.index_to_world(ijk, box_aff) - pts).max() < 1e-9
     assert not points_inside(map_points([[31.0, 5, 5]], box_aff), (72, 128, 128)).any()
+
+
+@pytest.mark.parametrize("codes,spacing,oblique", CASES)
+@pytest.mark.parametrize("order", ["C", "F"])
+def test_a_sample_reads_only_the_source_bounds(codes, spacing, oblique, order):
+    """Voxels outside source_bounds never reach the sample: the build may sample a CT still inflating."""
+    shape = (70, 70, 50)
+    src_aff = source_affine(codes, spacing, oblique, shape=shape)
+    ct = np.asarray(sampled(src_aff, shape), order=order)
+    mask = np.zeros(shape, np.uint8)
+    mask[28:40, 30:44, 20:29] = 21
+    plan = plan_sample(mask, src_aff, 21, margin_mm=3.0, shape=(24, 32, 32))
+    lo, hi = source_bounds(src_aff, plan.affine_ras, plan.shape)
+    assert np.all(lo >= 0) and np.all(hi <= shape), "the test box must lie inside the scan"
+    poisoned = np.full_like(ct, np.nan)
+    inside = tuple(slice(int(a), int(b)) for a, b in zip(lo, hi))
+    poisoned[inside] = ct[inside]
+    got = render_sample(poisoned, src_aff, plan).image
+    assert np.all(np.isfinite(got))
+    assert np.array_equal(got, make_sample(ct, src_aff, mask, 21, margin_mm=3.0, shape=(24, 32, 32)).image)

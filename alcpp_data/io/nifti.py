@@ -14,12 +14,14 @@ integer dtype when there is no scaling, which represents the same numbers).
 
 from __future__ import annotations
 
+import contextlib
 import gzip
 import os
 import threading
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import nibabel as nib
 import numpy as np
@@ -40,7 +42,7 @@ try:
 except ImportError:  # pragma: no cover - older python-isal: the file-object path below
     _MemoryGzipReader = None
 
-__all__ = ["Image", "ImageReadError", "BufferPool", "read_image", "read_header", "write_image"]
+__all__ = ["Image", "ImageReadError", "BufferPool", "ImageRead", "read_image", "read_header", "write_image"]
 
 
 class ImageReadError(Exception):
@@ -74,12 +76,14 @@ class BufferPool:
     scan's array faults in and zeroes the same amount of fresh memory again:
     about a fifth of the time of reading a 512x512x300 scan on these VMs
     (``bench/README.md``, case ``build``). A build that reads scan after scan
-    inflates into buffers from a pool instead. Thread-safe. The caller must not
-    use an array read into a buffer after giving that buffer back.
+    inflates into buffers from a pool instead, and reads the compressed files
+    into them too. Thread-safe. The caller must not use an array read into a
+    buffer after giving that buffer back.
 
     Parameters
     ----------
-    keep : at most this many free buffers are kept (the largest ones)
+    keep : at most this many free buffers are kept (the largest ones); a scan uses four at once
+        (CT and mask voxels, and their compressed bytes while they inflate)
     """
 
     def __init__(self, keep: int = 4):
@@ -171,19 +175,118 @@ def read_image(path: str | os.PathLike, *, fast: bool = True, buffers: "BufferPo
     img = read_header(path)
     shape, affine = _checked_grid(path, img)
     proxy = img.dataobj
-    try:
+    with _data_errors(path):
         if fast and str(path).endswith(".gz") and hasattr(proxy, "offset"):
             array = _read_fast(path, proxy, buffers, taken)
         else:
             array = np.asanyarray(proxy)
+    array = array.reshape(shape[:3])
+    return Image(array=array, affine_ras=affine, path=path)
+
+
+class ImageRead:
+    """An image being read on a background thread; with a ``.nii.gz``, its array fills slab by slab.
+
+    The header is read (and refused with :class:`ImageReadError`) in the constructor.
+    The voxels of a gzipped NIfTI in native byte order without scaling are inflated
+    in storage order, which for NIfTI runs along the last array axis: :meth:`wait`
+    with ``stop`` returns as soon as slabs ``[..., :stop]`` hold their voxels, so a
+    caller can work on the first slabs while the rest inflate (the inflater does
+    not hold the GIL). Any other image is read whole before :meth:`wait` returns.
+
+    Parameters
+    ----------
+    path : file path (as :func:`read_image`)
+    buffers, taken : as :func:`read_image`; a pooled buffer is listed in ``taken`` at once. The caller
+        must :meth:`join` before giving buffers back.
+    slab_chunk : progress is published every this many slabs
+    """
+
+    def __init__(self, path: str | os.PathLike, *, buffers: "BufferPool | None" = None, taken: list | None = None,
+                 slab_chunk: int = 16):
+        from .dicom import is_dicom_path
+
+        self.path = Path(path)
+        self._cond = threading.Condition()
+        self._stop = 0
+        self._image: Image | None = None
+        self._error: ImageReadError | None = None
+        self._done = False
+        streamed = False
+        if not is_dicom_path(self.path):
+            img = read_header(self.path)
+            shape, affine = _checked_grid(self.path, img)
+            proxy = img.dataobj
+            dtype = np.dtype(getattr(proxy, "dtype", np.float64))
+            streamed = (
+                _MemoryGzipReader is not None and str(self.path).endswith(".gz") and hasattr(proxy, "offset")
+                and getattr(proxy, "order", "F") == "F" and dtype.isnative
+                and float(proxy.slope) == 1.0 and float(proxy.inter) == 0.0 and int(np.prod(shape)) > 0
+            )
+        self.streamed = streamed
+        if streamed:
+            flat = _voxel_memory(proxy, buffers, taken)
+            slab_bytes = int(np.prod(shape[:2])) * dtype.itemsize
+            self._image = Image(array=_as_image_array(flat, proxy).reshape(shape[:3]), affine_ras=affine, path=self.path)
+            args = (self._stream, proxy, flat, buffers, slab_bytes, max(1, int(slab_chunk)))
+        else:
+            args = (self._whole, buffers, taken)
+        self._thread = threading.Thread(target=self._run, args=args, name="alcpp-read-ct", daemon=True)
+        self._thread.start()
+
+    def _stream(self, proxy, flat: np.ndarray, buffers, slab_bytes: int, slab_chunk: int) -> None:
+        def progress(nbytes: int) -> None:
+            with self._cond:
+                self._stop = nbytes // slab_bytes
+                self._cond.notify_all()
+
+        with _data_errors(self.path):
+            _inflate_voxels(self.path, proxy, flat, buffers, progress, chunk=slab_chunk * slab_bytes)
+
+    def _whole(self, buffers, taken) -> None:
+        self._image = read_image(self.path, buffers=buffers, taken=taken)
+
+    def _run(self, work, *args) -> None:
+        try:
+            work(*args)
+        except ImageReadError as exc:
+            self._error = exc
+        except Exception as exc:  # reported to the waiter like a read error, never lost in the thread
+            self._error = ImageReadError(f"{self.path}: unexpected error while reading ({type(exc).__name__}: {exc})")
+        with self._cond:
+            self._done = True
+            self._cond.notify_all()
+
+    def wait(self, stop: int | None = None) -> Image:
+        """Block until slabs ``[..., :stop]`` of the array hold their voxels (all slabs when None).
+
+        Returns the :class:`Image`; its voxels beyond the slabs waited for may not be read yet.
+        Raises the read's :class:`ImageReadError` (at once if the read failed).
+        """
+        with self._cond:
+            while True:
+                if self._error is not None:
+                    raise self._error
+                if self._done or (stop is not None and self._image is not None and self._stop >= stop):
+                    return self._image  # type: ignore[return-value]
+                self._cond.wait()
+
+    def join(self) -> None:
+        """Wait for the background thread to end (never raises): then no buffer is written any more."""
+        self._thread.join()
+
+
+@contextlib.contextmanager
+def _data_errors(path: Path):
+    """Reading voxel data: what the decoders raise becomes one :class:`ImageReadError` naming the file."""
+    try:
+        yield
     except ImageReadError:
         raise
     except EOFError:
         raise ImageReadError(f"{path}: truncated: the gzip stream ends before its end marker (was the copy cut short?)") from None
     except (OSError, zlib.error, ValueError) as exc:
         raise ImageReadError(f"{path}: voxel data unreadable ({type(exc).__name__}: {exc})") from None
-    array = array.reshape(shape[:3])
-    return Image(array=array, affine_ras=affine, path=path)
 
 
 def _fill(reader, buf: memoryview) -> int:
@@ -197,31 +300,84 @@ def _fill(reader, buf: memoryview) -> int:
     return got
 
 
-def _read_fast(path: Path, proxy, buffers: "BufferPool | None" = None, taken: list | None = None) -> np.ndarray:
-    """Inflate the voxel bytes straight into the array's memory (no intermediate copy of the stream)."""
+def _read_packed(path: Path, buffers: "BufferPool | None") -> memoryview:
+    """The compressed file's bytes: a view of a buffer from ``buffers`` (to be given back), else of new bytes.
+
+    Reading a 45 MB ``.nii.gz`` into fresh memory costs 25 ms, 16 ms of it faulting and zeroing that
+    memory; into a reused buffer, 9 ms.
+    """
+    if buffers is None:
+        return memoryview(path.read_bytes())
+    with open(path, "rb", buffering=0) as fh:
+        size = os.fstat(fh.fileno()).st_size
+        raw = buffers.take(size)
+        try:
+            got = _fill(fh, memoryview(raw)[:size])
+        except BaseException:
+            buffers.give(raw)
+            raise
+    return memoryview(raw)[:got]
+
+
+def _voxel_memory(proxy, buffers: "BufferPool | None", taken: list | None) -> np.ndarray:
+    """A flat array for the image's voxels (stored dtype), from ``buffers`` when given."""
     dtype = np.dtype(proxy.dtype)
     count = int(np.prod(proxy.shape))
     if buffers is not None and count:
         raw = buffers.take(count * dtype.itemsize)
         if taken is not None:
             taken.append(raw)
-        arr = raw[: count * dtype.itemsize].view(dtype)
-    else:
-        arr = np.empty(count, dtype=dtype)
+        return raw[: count * dtype.itemsize].view(dtype)
+    return np.empty(count, dtype=dtype)
+
+
+def _inflate_voxels(path: Path, proxy, arr: np.ndarray, buffers: "BufferPool | None" = None,
+                    progress: "Callable[[int], None] | None" = None, chunk: int = 0) -> None:
+    """Inflate the voxel bytes of a ``.nii.gz`` straight into ``arr`` (flat, stored dtype).
+
+    ``progress(n)`` is called each time the first ``n`` bytes are in place, every ``chunk`` bytes (with
+    the in-memory reader; once at the end otherwise).
+    """
     buf = memoryview(arr).cast("B")
     head = memoryview(bytearray(proxy.offset))  # header and extensions, read past
     if _MemoryGzipReader is not None:
-        reader = _MemoryGzipReader(path.read_bytes())
-        skipped, got = _fill(reader, head), _fill(reader, buf)
+        packed = _read_packed(path, buffers)
+        try:
+            reader = _MemoryGzipReader(packed)
+            skipped = _fill(reader, head)
+            got, step = 0, chunk if chunk > 0 and progress is not None else len(buf)
+            while got < len(buf):
+                n = _fill(reader, buf[got : got + step])
+                got += n
+                if n < step:
+                    break
+                if progress is not None and got < len(buf):
+                    progress(got)
+            del reader
+        finally:
+            if buffers is not None:
+                buffers.give(packed.obj)  # the reader is gone: nothing refers to the bytes any more
     else:
         opener = _igzip.open if _igzip is not None else gzip.open
         with opener(path, "rb") as fh:
             skipped, got = _fill(fh, head), _fill(fh, buf)
     if skipped < proxy.offset or got < len(buf):
         raise ImageReadError(
-            f"{path}: truncated: header promises {count * dtype.itemsize} bytes of voxel data "
+            f"{path}: truncated: header promises {len(buf)} bytes of voxel data "
             f"after offset {proxy.offset}, file holds {got}"
         )
+
+
+def _read_fast(path: Path, proxy, buffers: "BufferPool | None" = None, taken: list | None = None) -> np.ndarray:
+    """Inflate the voxel bytes straight into the array's memory (no intermediate copy of the stream)."""
+    arr = _voxel_memory(proxy, buffers, taken)
+    _inflate_voxels(path, proxy, arr, buffers)
+    return _as_image_array(arr, proxy)
+
+
+def _as_image_array(arr: np.ndarray, proxy) -> np.ndarray:
+    """Flat stored voxels -> the array nibabel gives: shaped, native byte order, scaled."""
+    dtype = np.dtype(proxy.dtype)
     arr = arr.reshape(proxy.shape, order=proxy.order)
     if not dtype.isnative:
         arr = arr.astype(dtype.newbyteorder("="))
