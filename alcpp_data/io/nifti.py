@@ -223,11 +223,14 @@ class ImageRead:
                 and getattr(proxy, "order", "F") == "F" and dtype.isnative
                 and float(proxy.slope) == 1.0 and float(proxy.inter) == 0.0 and int(np.prod(shape)) > 0
             )
-        self.streamed = streamed
         if streamed:
             flat = _voxel_memory(proxy, buffers, taken)
+            array = _as_image_array(flat, proxy).reshape(shape[:3])
+            streamed = np.may_share_memory(array, flat)  # a view that fills as ``flat`` does (never a copy)
+        self.streamed = streamed
+        if streamed:
             slab_bytes = int(np.prod(shape[:2])) * dtype.itemsize
-            self._image = Image(array=_as_image_array(flat, proxy).reshape(shape[:3]), affine_ras=affine, path=self.path)
+            self._image = Image(array=array, affine_ras=affine, path=self.path)
             args = (self._stream, proxy, flat, buffers, slab_bytes, max(1, int(slab_chunk)))
         else:
             args = (self._whole, buffers, taken)
