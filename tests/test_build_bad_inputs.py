@@ -332,3 +332,24 @@ def test_unexpected_error_while_reading_loses_only_that_scan(tmp_path, monkeypat
     report = build_dataset(root, tmp_path / "out", BuildConfig(allow_unlabelled=True), progress=False, log=lambda m: None)
     assert set(read_index(tmp_path / "out")["scan_id"]) == {"sub-a", "sub-c"}
     assert any(s["scan_id"] == "sub-b" and "unexpected error (RuntimeError: planted bug)" in s["reason"] for s in report.skipped)
+
+
+@pytest.mark.parametrize("stream_ct", [False, True])
+def test_a_damaged_deflate_stream_is_a_bad_file_named_like_any_other(tmp_path, stream_ct):
+    """ISA-L's own error for corrupt data is a read error: the CT is still named before the mask."""
+    from alcpp_data.build import ScanError, read_scan
+    from tests.test_nifti import _bad_deflate_block
+
+    ct, _ = good_scan()
+    big_mask = np.zeros((64, 64, 40), np.uint8)
+    big_mask[20:40, 20:40, 10:30] = 20
+    ct_path = put(tmp_path, "sub-bad", ct)
+    mask_path = _bad_deflate_block(tmp_path / "m.nii.gz", big_mask)
+    write_image(ct_path, ct, AFF)
+    with pytest.raises(ScanError) as info:
+        read_scan(ct_path, mask_path, "verse", stream_ct=stream_ct)
+    assert info.value.file == mask_path and "voxel data unreadable" in info.value.reason
+    ct_path.write_bytes(ct_path.read_bytes()[:3000])  # now both are bad: the CT is named
+    with pytest.raises(ScanError) as info:
+        read_scan(ct_path, mask_path, "verse", stream_ct=stream_ct)
+    assert info.value.file == ct_path and "truncated" in info.value.reason

@@ -238,3 +238,45 @@ def test_image_read_of_a_cut_or_bad_file_names_it(tmp_path):
     junk.write_bytes(gzip.compress(b"not a nifti header" * 30))
     with pytest.raises(ImageReadError, match=r"junk\.nii\.gz: not a readable NIfTI"):
         ImageRead(junk)  # a bad header is refused at once, before any thread starts
+
+
+def _bad_deflate_block(path, data):
+    """A .nii.gz whose header member is sound and whose voxel member starts with an invalid deflate block."""
+    img = nib.Nifti1Image(data, np.eye(4))
+    whole = img.to_bytes()
+    cut = int(img.header["vox_offset"]) + 65536  # past what a header read inflates ahead
+    rest = bytearray(gzip.compress(whole[cut:], mtime=0))
+    rest[10] = 0b111  # BFINAL=1, BTYPE=11: a block type no decoder accepts
+    path.write_bytes(gzip.compress(whole[:cut], mtime=0) + bytes(rest))
+    return path
+
+
+@pytest.mark.parametrize("reader", ["in-memory", "file-object", "background"])
+def test_damaged_deflate_data_name_the_file(tmp_path, monkeypatch, reader):
+    """Every decoder's own error type (ISA-L raises neither OSError nor zlib.error) becomes one line naming the file."""
+    import alcpp_data.io.nifti as nifti
+
+    path = _bad_deflate_block(tmp_path / "bad.nii.gz", _ramp_ct((64, 64, 40)))
+    if reader == "file-object":
+        monkeypatch.setattr(nifti, "_MemoryGzipReader", None)
+    with pytest.raises(ImageReadError, match=r"bad\.nii\.gz: voxel data unreadable"):
+        if reader == "background":
+            nifti.ImageRead(path).wait()
+        else:
+            read_image(path)
+
+
+def test_a_bug_in_the_background_reader_reaches_the_waiter_as_itself(tmp_path, monkeypatch):
+    """Not every failure is a bad file: a bug raised on the reading thread is re-raised as it was, and ends the wait."""
+    import alcpp_data.io.nifti as nifti
+
+    path = _save(tmp_path, "ct.nii.gz", _ramp_ct((8, 8, 8)))
+
+    def broken(*a, **k):
+        raise KeyError("planted")
+
+    monkeypatch.setattr(nifti, "_inflate_voxels", broken)
+    reading = nifti.ImageRead(path)
+    with pytest.raises(KeyError, match="planted"):
+        reading.wait(4)
+    reading.join()

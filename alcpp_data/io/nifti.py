@@ -33,6 +33,10 @@ try:  # optional accelerator; pure gzip fallback keeps the reader working withou
 except ImportError:  # pragma: no cover - exercised only where isal is missing
     _igzip = None
 try:
+    from isal.isal_zlib import error as _IsalError  # a damaged deflate stream (not an OSError or zlib.error)
+except ImportError:  # pragma: no cover - exercised only where isal is missing
+    _IsalError = zlib.error
+try:
     # ISA-L's C gzip reader over an in-memory stream. Fed the whole compressed file, it inflates into
     # the array without taking the GIL between blocks: reading from a file object instead, it must
     # take the GIL for every 512 KiB block, and beside a busy Python thread (the build's other stage)
@@ -210,7 +214,7 @@ class ImageRead:
         self._cond = threading.Condition()
         self._stop = 0
         self._image: Image | None = None
-        self._error: ImageReadError | None = None
+        self._error: BaseException | None = None
         self._done = False
         streamed = False
         if not is_dicom_path(self.path):
@@ -252,19 +256,18 @@ class ImageRead:
     def _run(self, work, *args) -> None:
         try:
             work(*args)
-        except ImageReadError as exc:
+        except BaseException as exc:  # handed to the waiter as raised (a bug stays a bug, not a bad file)
             self._error = exc
-        except Exception as exc:  # reported to the waiter like a read error, never lost in the thread
-            self._error = ImageReadError(f"{self.path}: unexpected error while reading ({type(exc).__name__}: {exc})")
-        with self._cond:
-            self._done = True
-            self._cond.notify_all()
+        finally:
+            with self._cond:
+                self._done = True
+                self._cond.notify_all()
 
     def wait(self, stop: int | None = None) -> Image:
         """Block until slabs ``[..., :stop]`` of the array hold their voxels (all slabs when None).
 
         Returns the :class:`Image`; its voxels beyond the slabs waited for may not be read yet.
-        Raises the read's :class:`ImageReadError` (at once if the read failed).
+        Raises what the read raised (at once if it failed): :class:`ImageReadError` for a bad file.
         """
         with self._cond:
             while True:
@@ -288,7 +291,7 @@ def _data_errors(path: Path):
         raise
     except EOFError:
         raise ImageReadError(f"{path}: truncated: the gzip stream ends before its end marker (was the copy cut short?)") from None
-    except (OSError, zlib.error, ValueError) as exc:
+    except (OSError, zlib.error, _IsalError, ValueError) as exc:
         raise ImageReadError(f"{path}: voxel data unreadable ({type(exc).__name__}: {exc})") from None
 
 
