@@ -285,23 +285,6 @@ def process_scan(
     ``scan`` is the scan as already read by :func:`read_scan` (or the ScanError it raised); without it
     the scan is read here. ``threads``: threads that build the scan's samples side by side.
     """
-    return _write_scan_files(_assemble_scan(rec, cfg, src_root, scan=scan, threads=threads), out_root)
-
-
-@dataclass
-class _Assembled:
-    """One scan's samples and record, built but not yet written (what :func:`_write_scan_files` writes)."""
-
-    rec: ScanRecord
-    record: dict
-    samples: list = field(default_factory=list)  # quantised images, shard row order
-    heat: list = field(default_factory=list)  # their dense heatmaps, when built
-    t0: float = 0.0
-
-
-def _assemble_scan(rec: ScanRecord, cfg: BuildConfig, src_root: Path, *, scan: "Scan | ScanError | None" = None,
-                   threads: int = 1) -> _Assembled:
-    """Everything :func:`process_scan` does before writing files; the scan's voxels are no longer needed after."""
     t0 = time.perf_counter()
     record = {
         "scan_id": rec.scan_id,
@@ -317,12 +300,12 @@ def _assemble_scan(rec: ScanRecord, cfg: BuildConfig, src_root: Path, *, scan: "
     skipped, notes = record["skipped"], record["notes"]
     if rec.mask is None:
         skipped.append(_skip(rec, None, rec.ct, "no vertebra mask found beside this CT (expected ..._seg-vert_msk.nii.gz)"))
-        return _Assembled(rec, record, t0=t0)
+        return record
     if scan is None:
         scan = _read_for(rec, cfg)
     if isinstance(scan, ScanError):
         skipped.append(_skip(rec, None, scan.file, scan.reason))
-        return _Assembled(rec, record, t0=t0)
+        return record
     ct_img, mask, slices = scan.ct, scan.mask, scan.slices
     affine = ct_img.affine_ras
     ct = ct_img.array
@@ -405,9 +388,8 @@ def _assemble_scan(rec: ScanRecord, cfg: BuildConfig, src_root: Path, *, scan: "
         built = iter(_build_samples(ct, affine, mask, [(d[1], d[2]) for d in todo], cfg, threads, scan.ct_ready))
         scan.ct_ready()  # a CT cut short after the last vertebra is still refused, as when read whole
     except ScanError as exc:  # the CT's voxels, read while the samples were built, are unreadable
-        record = {**record, "rows": [], "skipped": [_skip(rec, None, exc.file, exc.reason)], "notes": [], "findings": [],
-                  "files": {}}
-        return _Assembled(rec, record, t0=t0)
+        return {**record, "rows": [], "skipped": [_skip(rec, None, exc.file, exc.reason)], "notes": [], "findings": [],
+                "files": {}}
 
     samples, rows, heat = [], [], []
     for d in decided:
@@ -460,14 +442,6 @@ def _assemble_scan(rec: ScanRecord, cfg: BuildConfig, src_root: Path, *, scan: "
                 "shard_row": len(rows),
             }
         )
-    record["rows"] = rows
-    return _Assembled(rec, record, samples, heat, t0)
-
-
-def _write_scan_files(done: _Assembled, out_root: Path) -> dict:
-    """Write an assembled scan's shard (and heatmap shard); return its record, with the files and rows."""
-    rec, record, samples, heat = done.rec, done.record, done.samples, done.heat
-    skipped, rows = record["skipped"], record["rows"]
     if samples:
         shard_rel = f"shards/{rec.scan_id}.npy"
         heat_rel = f"shards/{rec.scan_id}.heatmaps.npy" if heat else ""
@@ -490,7 +464,7 @@ def _write_scan_files(done: _Assembled, out_root: Path) -> dict:
             r["shard"] = shard_rel
             r["heatmap_shard"] = heat_rel
     record["rows"] = rows
-    record["seconds"] = round(time.perf_counter() - done.t0, 3)
+    record["seconds"] = round(time.perf_counter() - t0, 3)
     return record
 
 
@@ -580,33 +554,19 @@ def _pooled_worker(args, threads: int = 1) -> dict:
 
 
 def _worker(args, scan: "Scan | ScanError | Exception | None", threads: int = 1) -> dict:
-    """Build one scan already read (or the error reading it raised), write its files and record; never raises."""
+    """Build one scan already read (or the error reading it raised) and write its record; never raises."""
     rec, cfg, src_root, out_root = args
     try:
         if isinstance(scan, Exception) and not isinstance(scan, ScanError):
             raise scan
-        assembled = _assemble_scan(rec, cfg, src_root, scan=scan, threads=threads)
+        record = process_scan(rec, cfg, src_root, out_root, scan=scan, threads=threads)
     except Exception as exc:  # a bug or an unforeseen input must not take the other scans down
-        return _unexpected(rec, cfg, exc)
-    return _finish(assembled, cfg, out_root)
-
-
-def _unexpected(rec: ScanRecord, cfg: BuildConfig, exc: Exception) -> dict:
-    """The record of a scan that a bug or an unforeseen input stopped (not written: a rerun tries again)."""
-    return {
-        "scan_id": rec.scan_id, "subject": rec.subject, "config_hash": cfg.digest(), "inputs": {},
-        "rows": [], "notes": [], "findings": [], "files": {},
-        "skipped": [_skip(rec, None, rec.ct, f"unexpected error ({type(exc).__name__}: {exc}); please report it")],
-    }
-
-
-def _finish(assembled: _Assembled, cfg: BuildConfig, out_root: Path) -> dict:
-    """Write an assembled scan's shards, then its build record; return the record; never raises."""
-    rec = assembled.rec
-    try:
-        record = _write_scan_files(assembled, out_root)
-    except Exception as exc:  # as in _worker
-        return _unexpected(rec, cfg, exc)
+        record = {
+            "scan_id": rec.scan_id, "subject": rec.subject, "config_hash": cfg.digest(), "inputs": {},
+            "rows": [], "notes": [], "findings": [], "files": {},
+            "skipped": [_skip(rec, None, rec.ct, f"unexpected error ({type(exc).__name__}: {exc}); please report it")],
+        }
+        return record  # not recorded: a rerun tries this scan again
     if record.pop("retry", False):
         return record
     try:

@@ -87,12 +87,8 @@ class Scan:
 
         Raises :class:`ScanError` naming the CT when its voxels turn out unreadable.
         """
-        if self.ct_reading is None:
-            return
-        try:
-            self.ct_reading.wait(stop)
-        except ImageReadError as exc:
-            raise ScanError(self.ct_reading.path, _reason(exc)) from None
+        if self.ct_reading is not None:
+            _wait_ct(self.ct_reading, stop)
 
     def close(self) -> None:
         """Wait until nothing writes into the scan's buffers any more (the CT's reader has ended)."""
@@ -102,6 +98,14 @@ class Scan:
 
 def _reason(exc: ImageReadError) -> str:
     return str(exc).split(": ", 1)[-1]
+
+
+def _wait_ct(reading: ImageRead, stop: int | None = None) -> Image:
+    """``reading.wait(stop)``, a bad CT raised as the :class:`ScanError` that names it."""
+    try:
+        return reading.wait(stop)
+    except ImageReadError as exc:
+        raise ScanError(reading.path, _reason(exc)) from None
 
 
 def _mask_and_boxes(path: Path, label_map: str, buffers: BufferPool | None, taken: list | None):
@@ -183,22 +187,12 @@ def _read_streaming(ct_path: Path, mask_path: Path, label_map: str, buffers: Buf
         try:
             mask, mask_aff, slices = _mask_and_boxes(mask_path, label_map, buffers, taken)
         except ImageReadError as exc:
-            try:
-                reading.wait()  # the CT is named first when both files are unreadable
-            except ImageReadError as ct_exc:
-                raise ScanError(ct_path, _reason(ct_exc)) from None
+            _wait_ct(reading)  # the CT is named first when both files are unreadable
             raise ScanError(mask_path, _reason(exc)) from None
-        try:
-            ct_img = reading.wait(0 if reading.streamed else None)  # streamed: the grid, voxels still coming
-        except ImageReadError as exc:
-            raise ScanError(ct_path, _reason(exc)) from None
-        def ct_whole() -> None:  # a CT whose voxels do not fill its own header is named before the mask
-            try:
-                reading.wait()
-            except ImageReadError as exc:
-                raise ScanError(ct_path, _reason(exc)) from None
-
-        mask, slices = _onto_ct_grid(ct_img, ct_path, mask, mask_aff, mask_path, slices, before_refusal=ct_whole)
+        ct_img = _wait_ct(reading, 0 if reading.streamed else None)  # streamed: the grid, voxels still coming
+        # A CT whose voxels do not fill its own header is named before a mask on another grid.
+        mask, slices = _onto_ct_grid(ct_img, ct_path, mask, mask_aff, mask_path, slices,
+                                     before_refusal=lambda: _wait_ct(reading))
     except BaseException:
         reading.join()  # nothing may write into the caller's buffers once this raises
         raise

@@ -180,7 +180,7 @@ def read_image(path: str | os.PathLike, *, fast: bool = True, buffers: "BufferPo
     shape, affine = _checked_grid(path, img)
     proxy = img.dataobj
     with _data_errors(path):
-        if fast and str(path).endswith(".gz") and hasattr(proxy, "offset"):
+        if fast and _inflatable(path, proxy):
             array = _read_fast(path, proxy, buffers, taken)
         else:
             array = np.asanyarray(proxy)
@@ -223,7 +223,7 @@ class ImageRead:
             proxy = img.dataobj
             dtype = np.dtype(getattr(proxy, "dtype", np.float64))
             streamed = (
-                _MemoryGzipReader is not None and str(self.path).endswith(".gz") and hasattr(proxy, "offset")
+                _MemoryGzipReader is not None and _inflatable(self.path, proxy)
                 and getattr(proxy, "order", "F") == "F" and dtype.isnative
                 and float(proxy.slope) == 1.0 and float(proxy.inter) == 0.0 and int(np.prod(shape)) > 0
             )
@@ -280,6 +280,11 @@ class ImageRead:
     def join(self) -> None:
         """Wait for the background thread to end (never raises): then no buffer is written any more."""
         self._thread.join()
+
+
+def _inflatable(path: Path, proxy) -> bool:
+    """Whether the voxels are a gzip stream at a known offset, which this module inflates itself."""
+    return str(path).endswith(".gz") and hasattr(proxy, "offset")
 
 
 @contextlib.contextmanager
