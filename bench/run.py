@@ -420,7 +420,7 @@ def _build_breakdown(src: Path, scans) -> dict:
     import alcpp_data.build.scan_job as B
 
     steps = {"read_ct_mask_label_boxes": "read_scan", "label_checks": "_check_landmarks", "box_and_grid": "plan_sample",
-             "crop_resample_window": "render_sample", "quantize": "quantize", "write_shard_fsync_sha256": "write_npy_atomic"}
+             "crop_resample_window_quantize": "render_quantized", "finish_shard_fsync_sha256": "_write_shards"}
     acc = {k: 0.0 for k in steps}
     saved = {name: getattr(B, name) for name in steps.values()}
 
@@ -529,15 +529,28 @@ def case_build(quick: bool) -> list[dict]:
     return out
 
 
+def _sitk_render_quantized(ct, affine_ras, plan, *, window_hu, window_order, out):
+    """The build's per-vertebra step as it was before the compiled loop: SimpleITK resampling for oblique grids,
+    then the window and quantisation as separate passes (axis-aligned grids unchanged)."""
+    import alcpp_data.samples.vertebra as V
+    from alcpp_data.geometry import index_map, signed_permutation
+    from alcpp_data.samples.trilinear import window_quantize
+
+    if signed_permutation(index_map(affine_ras, plan.affine_ras)[:3, :3]) is not None:
+        return V.render_quantized(ct, affine_ras, plan, window_hu=window_hu, window_order=window_order, out=out)
+    hu = V.resample(ct, affine_ras, plan.affine_ras, plan.shape, method="sitk")
+    return window_quantize(hu, window_hu, out=out)
+
+
 def case_oblique(quick: bool) -> list[dict]:
     """Oblique grids: the same 17-vertebra scans axis-aligned and tilted (7 deg about R, 5 about S).
 
-    Per cohort, the --jobs 1 build against its decode floor (interleaved rounds); on the tilted cohort
-    the build with SimpleITK's thread count per resampling at 1, 2 and all cores; and per vertebra the
-    oblique resampling now (SimpleITK) against the one before (scipy ``affine_transform`` on the same
-    source block), with the largest difference between them.
+    Per cohort, the --jobs 1 build against its decode floor (interleaved rounds); on the tilted cohort the
+    build with the oblique step as it was (SimpleITK, then window and quantise) as the peer; and per vertebra
+    the compiled trilinear loop against SimpleITK and scipy ``affine_transform`` on the same source blocks,
+    with the largest differences between them.
     """
-    import alcpp_data.samples.vertebra as V
+    import alcpp_data.build.scan_job as B
     from alcpp_data.build.config import BuildConfig
     from alcpp_data.build.run import build_dataset
     from alcpp_data.io.nifti import read_image
@@ -557,48 +570,48 @@ def case_oblique(quick: bool) -> list[dict]:
                 read_image(r.mask)
         return run
 
-    def build(kind, threads=V.SITK_THREADS):
-        target = WORK / f"ds_{kind}_t{threads}"
+    def build(kind, step=None):
+        target = WORK / f"ds_{kind}_{'sitk' if step else 'now'}"
 
         def run():
-            saved, V.SITK_THREADS = V.SITK_THREADS, threads
+            saved = B.render_quantized
+            B.render_quantized = step or saved
             try:
-                reports[kind, threads] = build_dataset(cohorts[kind], target, BuildConfig(), jobs=1, progress=False,
-                                                       log=lambda m: None)
+                reports[kind, step] = build_dataset(cohorts[kind], target, BuildConfig(), jobs=1, progress=False,
+                                                    log=lambda m: None)
             finally:
-                V.SITK_THREADS = saved
+                B.render_quantized = saved
         return (lambda: shutil.rmtree(target, ignore_errors=True)), run
 
     reps = 1 if quick else 3
-    cores = os.cpu_count() or 1
     fns = {"floor_aligned": floor("aligned"), "build_aligned": build("aligned"), "floor_oblique": floor("oblique"),
-           "build_oblique": build("oblique")}
-    fns.update({f"build_oblique_t{t}": build("oblique", t) for t in sorted({2, cores} - {V.SITK_THREADS})})
+           "build_oblique": build("oblique"), "build_oblique_sitk": build("oblique", _sitk_render_quantized)}
     t = timeset(fns, reps, warmup=0)
     out = []
     for kind in ("aligned", "oblique"):
-        rep = reports[kind, V.SITK_THREADS]
+        rep = reports[kind, None]
         out.append(row(f"build per scan, --jobs 1, 17 vertebrae, {kind} grids", scaled(t[f"build_{kind}"], n),
                        scaled(t[f"floor_{kind}"], n), "decode floor: read CT + mask",
                        scans=n, samples=rep.samples, skipped=len(rep.skipped), problems=len(rep.problems),
-                       ratio_build_over_floor=paired_ratio(t[f"build_{kind}"], t[f"floor_{kind}"]),
-                       sitk_threads=V.SITK_THREADS))
-    for th in sorted({2, cores} - {V.SITK_THREADS}):
-        out.append(row(f"build per scan, oblique, SimpleITK threads {th} vs {V.SITK_THREADS}",
-                       scaled(t["build_oblique"], n), scaled(t[f"build_oblique_t{th}"], n), f"{th} threads per resampling",
-                       ratio_build_over_floor=paired_ratio(t[f"build_oblique_t{th}"], t["floor_oblique"])))
+                       ratio_build_over_floor=paired_ratio(t[f"build_{kind}"], t[f"floor_{kind}"])))
+    out.append(row("build per scan, oblique grids: compiled loop vs SimpleITK", scaled(t["build_oblique"], n),
+                   scaled(t["build_oblique_sitk"], n), "the same build, SimpleITK + window + quantize per vertebra",
+                   ratio_sitk_build_over_floor=paired_ratio(t["build_oblique_sitk"], t["floor_oblique"])))
     out.extend(_oblique_per_vertebra(scans["oblique"][0], scans["aligned"][0], 3 if quick else 7))
     return out
 
 
 def _oblique_per_vertebra(scan_oblique, scan_aligned, reps: int) -> list[dict]:
-    """Per vertebra: SimpleITK (now) vs scipy affine_transform (before) on one tilted scan, same blocks."""
+    """Per vertebra on one tilted scan, same source blocks: the compiled loop (now) vs SimpleITK (the path
+    before) and scipy affine_transform (the one before that); fused with window + quantize vs SimpleITK then
+    window + quantize."""
     from scipy import ndimage
 
     import alcpp_data.samples.vertebra as V
     from alcpp_data.build.config import BuildConfig
     from alcpp_data.geometry import index_map, label_slices
     from alcpp_data.io.nifti import read_image
+    from alcpp_data.samples.trilinear import window_quantize
 
     def plans(scan):
         ct, mask = read_image(scan.ct), read_image(scan.mask).array
@@ -608,7 +621,7 @@ def _oblique_per_vertebra(scan_oblique, scan_aligned, reps: int) -> list[dict]:
     ct, pl = plans(scan_oblique)
     src, aff = ct.array.T, ct.affine_ras[:, [2, 1, 0, 3]]  # the C-ordered view resample() works on
 
-    def before():
+    def scipy_path():
         res = []
         for p in pl:
             lo, hi = V.source_bounds(aff, p.affine_ras, p.shape)
@@ -618,14 +631,15 @@ def _oblique_per_vertebra(scan_oblique, scan_aligned, reps: int) -> list[dict]:
                                                 mode="nearest", prefilter=False, output=np.float32))
         return res
 
-    def now(threads=V.SITK_THREADS):
-        def run():
-            saved, V.SITK_THREADS = V.SITK_THREADS, threads
-            try:
-                return [V.resample(ct.array, ct.affine_ras, p.affine_ras, p.shape) for p in pl]
-            finally:
-                V.SITK_THREADS = saved
-        return run
+    def resample(method):
+        return lambda: [V.resample(ct.array, ct.affine_ras, p.affine_ras, p.shape, method=method) for p in pl]
+
+    def fused():
+        return [V.render_quantized(ct.array, ct.affine_ras, p)[0] for p in pl]
+
+    def sitk_then_window_quantize():
+        return [window_quantize(V.resample(ct.array, ct.affine_ras, p.affine_ras, p.shape, method="sitk"),
+                                V.WINDOW_HU)[0] for p in pl]
 
     ct_a, pl_a = plans(scan_aligned)
 
@@ -633,14 +647,21 @@ def _oblique_per_vertebra(scan_oblique, scan_aligned, reps: int) -> list[dict]:
         for p in pl_a:
             V.resample(ct_a.array, ct_a.affine_ras, p.affine_ras, p.shape)
 
-    t = timeset({"now": now(), "now_t2": now(2), "before": before, "aligned": aligned}, reps)
-    diff = max(float(np.abs(a - b).max()) for a, b in zip(now()(), before()))
+    fused()  # compiled (or loaded from numba's cache) before timing
+    t = timeset({"now": resample("general"), "sitk": resample("sitk"), "scipy": scipy_path, "fused": fused,
+                 "sitk_wq": sitk_then_window_quantize, "aligned": aligned}, reps)
+    now, sitk = resample("general")(), resample("sitk")()
+    diff_sitk = max(float(np.abs(a - b).max()) for a, b in zip(now, sitk))
+    diff_scipy = max(float(np.abs(a - b).max()) for a, b in zip(now, scipy_path()))
+    counts = max(int(np.abs(a.astype(np.int32) - b).max()) for a, b in zip(fused(), sitk_then_window_quantize()))
     k = len(pl)
     return [row(f"oblique resampling per vertebra (72x128x128, {k} vertebrae)", scaled(t["now"], k),
-                scaled(t["before"], k), "scipy.ndimage.affine_transform (before)", max_abs_diff_hu=diff,
-                ms_per_vertebra_sitk_2_threads=1e3 * t["now_t2"]["median_s"] / k,
+                scaled(t["sitk"], k), "SimpleITK ResampleImageFilter (before)", max_abs_diff_hu_vs_sitk=diff_sitk,
+                max_abs_diff_hu_vs_scipy=diff_scipy, ms_per_vertebra_scipy_affine_transform=1e3 * t["scipy"]["median_s"] / k,
                 ms_per_vertebra_axis_aligned_separable=1e3 * t["aligned"]["median_s"] / len(pl_a),
-                ratio_oblique_over_axis_aligned=(t["now"]["median_s"] / k) / (t["aligned"]["median_s"] / len(pl_a)))]
+                ratio_oblique_over_axis_aligned=(t["now"]["median_s"] / k) / (t["aligned"]["median_s"] / len(pl_a))),
+            row(f"oblique vertebra resampled + windowed + quantised ({k} vertebrae)", scaled(t["fused"], k),
+                scaled(t["sitk_wq"], k), "SimpleITK, then window + quantize", max_diff_quantised_counts=counts)]
 
 
 def _current_dataset(root) -> bool:

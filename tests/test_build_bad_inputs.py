@@ -185,29 +185,32 @@ def test_no_partial_files_left(corpus):
 
 
 def test_full_disk_loses_only_that_scan(tmp_path, monkeypatch):
-    import alcpp_data.build.scan_job as b
+    """The disk fills while sub-b's rows are written to its shard: only sub-b is lost, nothing half-written
+    stays, and a rerun (disk freed) completes it and removes a temporary file a killed build left."""
+    import os
+
+    from alcpp_data.io.atomic import temp_path
 
     root = tmp_path / "src"
     put(root, "sub-a", *good_scan(0))
     put(root, "sub-b", *good_scan(1))
-    real = b.write_npy_atomic
+    real = os.pwrite
 
-    def flaky(path, array):
-        if "sub-b" in str(path):
-            # Leave a temporary file behind the way a real ENOSPC mid-write would, then fail.
-            from alcpp_data.io.atomic import temp_path
+    def full_for_b(fd, data, offset):
+        if offset > 0 and "sub-b" in os.readlink(f"/proc/self/fd/{fd}"):  # the header goes in, the rows do not
+            raise OSError(28, "No space left on device")
+        return real(fd, data, offset)
 
-            temp_path(path).write_bytes(b"partial")
-            raise OSError(28, "No space left on device", str(path))
-        return real(path, array)
-
-    monkeypatch.setattr(b, "write_npy_atomic", flaky)
+    monkeypatch.setattr(os, "pwrite", full_for_b)
     out = tmp_path / "out"
     report = build_dataset(root, out, BuildConfig(allow_unlabelled=True), progress=False, log=lambda m: None)
     index = read_index(out)
     assert set(index["scan_id"]) == {"sub-a"}
     assert any("No space left on device" in s["reason"] and s["scan_id"] == "sub-b" for s in report.skipped)
-    monkeypatch.setattr(b, "write_npy_atomic", real)
+    assert not [p for p in out.rglob("*") if ".tmp-" in p.name]
+    monkeypatch.setattr(os, "pwrite", real)
+    stale = temp_path(out / "shards" / "sub-b.npy")
+    stale.with_name(stale.name.replace(str(os.getpid()), "99999999")).write_bytes(b"partial")  # a killed build's
     # The rerun (disk freed) cleans the leftover and completes sub-b.
     report = build_dataset(root, out, BuildConfig(allow_unlabelled=True), progress=False, log=lambda m: None)
     assert set(read_index(out)["scan_id"]) == {"sub-a", "sub-b"} and report.reused == 1

@@ -1,4 +1,5 @@
-"""Oblique source grids: the SimpleITK path is trilinear interpolation at the output voxel centres.
+"""Oblique source grids: the compiled loop (the default) and SimpleITK (the peer) are trilinear interpolation
+at the output voxel centres.
 
 The reference is computed here, independently of the package's resampling code: every output voxel
 centre is mapped into source indices with the affines alone and the source is evaluated there by
@@ -63,8 +64,9 @@ GRIDS = [
 ]
 
 
+@pytest.mark.parametrize("method", ["auto", "sitk"])
 @pytest.mark.parametrize("codes,spacing,deg_a,deg_b,order,dtype", GRIDS)
-def test_oblique_resample_is_trilinear_at_the_voxel_centres(codes, spacing, deg_a, deg_b, order, dtype):
+def test_oblique_resample_is_trilinear_at_the_voxel_centres(codes, spacing, deg_a, deg_b, order, dtype, method):
     rng = np.random.default_rng(abs(hash(codes)) % 1000)
     src_aff = two_axis_affine(codes, spacing, deg_a, deg_b, (1.0, -2.0, 3.0), SHAPE)
     assert g.signed_permutation(src_aff[:3, :3]) is None, "the test grid must be oblique"
@@ -74,7 +76,7 @@ def test_oblique_resample_is_trilinear_at_the_voxel_centres(codes, spacing, deg_
     lo, hi = g.grid_box(src_aff, SHAPE)
     out_shape = (18, 26, 22)
     out_aff = g.grid_affine(lo - np.array([4.0, -3.0, 6.0]), hi + np.array([5.0, 2.0, -4.0]), out_shape, "SPL")
-    out = resample(src, src_aff, out_aff, out_shape)
+    out = resample(src, src_aff, out_aff, out_shape, method=method)
     ref, ijk_src = trilinear_reference(src, src_aff, out_aff, out_shape, AIR_HU)
     assert_float32_rounding(out, ref, src)
     outside = np.any((ijk_src <= -1) | (ijk_src >= np.array(SHAPE) - 0), axis=-1)
@@ -98,7 +100,7 @@ def test_other_fill_values_and_a_single_plane():
         assert np.any(out == np.float32(cval))
 
 
-def test_the_thread_count_does_not_change_the_values(monkeypatch):
+def test_the_sitk_thread_count_does_not_change_the_values(monkeypatch):
     rng = np.random.default_rng(2)
     src_aff = two_axis_affine("RAS", (0.8, 0.8, 1.0), 7.0, 7.0, (0, 0, 0), SHAPE)
     src = rng.normal(0, 300, size=SHAPE).astype(np.float32)
@@ -106,7 +108,7 @@ def test_the_thread_count_does_not_change_the_values(monkeypatch):
     results = []
     for threads in (1, 2, 3):
         monkeypatch.setattr(V, "SITK_THREADS", threads)
-        results.append(resample(src, src_aff, out_aff, (20, 24, 24)))
+        results.append(resample(src, src_aff, out_aff, (20, 24, 24), method="sitk"))
     assert all(np.array_equal(r, results[0]) for r in results[1:])
 
 
@@ -129,25 +131,26 @@ def test_sitk_index_transform_follows_numpy_axes():
     assert img.GetPixel(5, 1, 2) == a[2, 1, 5]
     # A pure shift by whole voxels moves the array by exactly that many numpy indices.
     shift = np.array([1.0, -2.0, 3.0])
-    out = V._resample_oblique(a, np.eye(3), shift, (4, 5, 6), cval=-7.0)
+    out = V._resample_sitk(a, np.eye(3), shift, (4, 5, 6), cval=-7.0)
     i, j, k = 1, 3, 2
     assert out[i, j, k] == a[i + 1, j - 2, k + 3]
 
 
-def test_axis_aligned_grids_never_take_the_oblique_path(monkeypatch):
-    """Permuted and flipped but axis-aligned grids stay on the separable path (their samples are unchanged)."""
-    def refuse(*a, **k):
-        raise AssertionError("oblique path taken for an axis-aligned grid")
-
-    monkeypatch.setattr(V, "_resample_oblique", refuse)
+@pytest.mark.parametrize("method", ["auto", "separable", "sitk"])
+def test_axis_aligned_grids_are_trilinear_on_every_path(method):
+    """Permuted and flipped but axis-aligned grids: the default loop and both references give the direct
+    trilinear values to float32 rounding."""
     rng = np.random.default_rng(1)
     src = rng.normal(0, 300, size=SHAPE).astype(np.float32)
     for codes in ("RAS", "LPI", "PIR", "SLA"):
         aff = two_axis_affine(codes, (0.8, 1.1, 1.7), 0.0, 0.0, (0, 0, 0), SHAPE)
         out_aff = g.grid_affine([-10, -12, -9], [10, 12, 9], (18, 24, 20))
-        out = resample(src, aff, out_aff, (18, 24, 20))
+        out = resample(src, aff, out_aff, (18, 24, 20), method=method)
         ref, _ = trilinear_reference(src, aff, out_aff, (18, 24, 20), AIR_HU)
-        assert np.abs(out - ref).max() < 1e-3
+        if method == "separable":  # three float32 passes: a little more rounding than one float64 evaluation
+            assert np.abs(out - ref).max() < 1e-3
+        else:
+            assert_float32_rounding(out, ref, src)
 
 
 def test_landmarks_map_exactly_into_an_oblique_sample():
@@ -188,6 +191,6 @@ def test_real_oblique_verse_grid(shared_data):
     slices = label_slices(mask)
     for label in sorted(slices)[:3]:
         plan = plan_sample(mask, img.affine_ras, label, margin_mm=5.0, shape=(24, 32, 32), slices=slices[label])
-        out = resample(ct, img.affine_ras, plan.affine_ras, plan.shape)
         ref, _ = trilinear_reference(ct, img.affine_ras, plan.affine_ras, plan.shape, AIR_HU)
-        assert_float32_rounding(out, ref, ct)
+        for method in ("auto", "sitk"):
+            assert_float32_rounding(resample(ct, img.affine_ras, plan.affine_ras, plan.shape, method=method), ref, ct)

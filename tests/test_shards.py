@@ -58,3 +58,68 @@ def test_quantize_is_round_of_scaled_clipped_values(dtype):
     inside = (x >= 0) & (x <= 1)
     assert np.abs(dequantize(q)[inside] - x[inside]).max() <= 0.5 / 65535 + 1e-7
     assert x.min() < 0 and q.min() == 0 and q.max() == 65535
+
+
+def test_row_writer_writes_what_write_npy_atomic_writes(tmp_path):
+    """Rows put in any order, from threads, give the same file and sha256 as writing the array whole."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from alcpp_data.shards.format import RowWriter, sha256_file, write_npy_atomic
+
+    rng = np.random.default_rng(0)
+    array = rng.integers(0, 65535, size=(6, 5, 7, 3), dtype=np.uint16)
+    expected = write_npy_atomic(tmp_path / "whole.npy", array)
+    target = np.zeros_like(array)
+    w = RowWriter(tmp_path / "rows.npy", target)
+    assert not (tmp_path / "rows.npy").exists()
+
+    def fill(i):
+        target[i] = array[i]
+        w.put(i)
+
+    with ThreadPoolExecutor(2) as pool:
+        list(pool.map(fill, [4, 1, 5, 0, 3, 2]))
+    assert w.commit() == expected
+    assert (tmp_path / "rows.npy").read_bytes() == (tmp_path / "whole.npy").read_bytes()
+    assert sha256_file(tmp_path / "rows.npy") == expected[0]
+    assert np.array_equal(np.load(tmp_path / "rows.npy"), array)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["rows.npy", "whole.npy"]
+
+
+def test_row_writer_rows_dropped_after_writing_and_abort(tmp_path):
+    from alcpp_data.shards.format import RowWriter, write_npy_atomic
+
+    array = np.arange(4 * 3 * 2, dtype=np.uint16).reshape(4, 3, 2)
+    w = RowWriter(tmp_path / "s.npy", array)
+    for i in range(4):
+        w.put(i)
+    kept = array[[0, 2, 3]]
+    digest = w.commit(kept)
+    assert digest == write_npy_atomic(tmp_path / "ref.npy", kept)
+    assert np.array_equal(np.load(tmp_path / "s.npy"), kept)
+    w2 = RowWriter(tmp_path / "t.npy", array)
+    w2.put(0)
+    w2.abort()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ref.npy", "s.npy"]
+
+
+def test_row_writer_a_failed_write_surfaces_at_commit_and_leaves_nothing(tmp_path, monkeypatch):
+    import os
+
+    from alcpp_data.shards.format import RowWriter
+
+    array = np.ones((3, 4, 4), np.uint16)
+    w = RowWriter(tmp_path / "s.npy", array)
+    real = os.pwrite
+
+    def full(fd, data, offset):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(os, "pwrite", full)
+    w.put(1)
+    monkeypatch.setattr(os, "pwrite", real)
+    w.put(0)
+    w.put(2)
+    with pytest.raises(OSError, match="No space"):
+        w.commit()
+    assert list(tmp_path.iterdir()) == []

@@ -26,8 +26,8 @@ from alcpp_data.io.nifti import BufferPool
 from alcpp_data.io.scan import Scan, ScanError, foreign_labels_note, read_scan
 from alcpp_data.io.verse import CentroidError, ScanRecord, read_centroids
 from alcpp_data.samples.heatmaps import gaussian_heatmaps
-from alcpp_data.samples.vertebra import map_points, plan_sample, points_inside, render_sample, source_bounds
-from alcpp_data.shards.format import quantize, write_npy_atomic
+from alcpp_data.samples.vertebra import map_points, plan_sample, points_inside, render_quantized, source_bounds
+from alcpp_data.shards.format import RowWriter, write_npy_atomic
 
 __all__ = ["process_scan"]
 
@@ -196,34 +196,35 @@ def _decide(rec: ScanRecord, cfg: BuildConfig, scan: Scan, name: str, label: int
     return _Todo(name, label, box_slices, partial, points, has)
 
 
-def _build_samples(ct: np.ndarray, affine: np.ndarray, mask: np.ndarray, todo: Sequence[tuple[int, tuple]],
-                   cfg: BuildConfig, threads: int, ready: Callable[[int], None] | None = None
-                   ) -> list[tuple[np.ndarray, object, np.ndarray | None]]:
-    """For each ``(label, box slices)``: the sample's affine, its box, and its quantised image (None when
-    the CT is not finite there), in ``todo``'s order, built on up to ``threads`` threads.
+def _render_samples(shard: np.ndarray, ct: np.ndarray, affine: np.ndarray, plans: Sequence, cfg: BuildConfig,
+                    threads: int, ready: Callable[[int], None] | None = None,
+                    done: Callable[[int], None] | None = None) -> list[int]:
+    """Render every plan's quantised image straight into its row of ``shard`` ((n, *shape) uint16) on up to
+    ``threads`` threads; return each row's count of voxels that are not finite.
 
     ``ready(stop)`` blocks until the CT's slabs ``[..., :stop]`` are read (a CT still inflating): the
     samples are then built in the order their voxels arrive, each as soon as its slabs are in.
+    ``done(i)`` is called (on the thread that built it) once row ``i`` is complete.
     """
-    plans = [plan_sample(mask, affine, label, margin_mm=cfg.margin_mm, shape=cfg.shape, slices=sl) for label, sl in todo]
     stops = [int(np.clip(source_bounds(affine, p.affine_ras, p.shape)[1][2], 0, ct.shape[2])) for p in plans]
+    bad = [0] * len(plans)
 
-    def one(i: int):
+    def one(i: int) -> None:
         if ready is not None:
             ready(stops[i])
-        s = render_sample(ct, affine, plans[i], window_hu=cfg.window_hu, window_order=cfg.window_order)
-        return plans[i].affine_ras, plans[i].box, (quantize(s.image) if np.all(np.isfinite(s.image)) else None)
+        bad[i] = render_quantized(ct, affine, plans[i], window_hu=cfg.window_hu, window_order=cfg.window_order,
+                                  out=shard[i])[1]
+        if done is not None:
+            done(i)
 
     order = sorted(range(len(plans)), key=stops.__getitem__)
-    out: list = [None] * len(plans)
     if threads <= 1 or len(plans) <= 1:
         for i in order:
-            out[i] = one(i)
+            one(i)
     else:
         with ThreadPoolExecutor(max_workers=min(threads, len(plans)), thread_name_prefix="alcpp-sample") as pool:
-            for i, r in zip(order, pool.map(one, order)):
-                out[i] = r
-    return out
+            list(pool.map(one, order))
+    return bad
 
 
 def _landmarks_in_sample(rec: ScanRecord, cfg: BuildConfig, d: _Todo, sample_affine: np.ndarray
@@ -267,45 +268,81 @@ def _row(rec: ScanRecord, d: _Todo, ijk: np.ndarray, ras: np.ndarray, sample_aff
     }
 
 
-def _assemble(rec: ScanRecord, cfg: BuildConfig, scan: Scan, src_root: Path, decided: list, built,
-              centroids: dict[int, np.ndarray], skipped: list) -> tuple[list, list, list]:
-    """The scan's (quantised images, index rows, dense heatmaps), in vertebra order; every skip added to ``skipped``.
+def _shard_names(rec: ScanRecord, cfg: BuildConfig) -> tuple[str, str]:
+    """The scan's shard and dense-heatmap shard names (relative to OUT; the second is '' without dense heatmaps)."""
+    shard_rel = f"shards/{checked_id(rec.scan_id)}.npy"  # guard: discovery refuses ids that are not safe file names
+    return shard_rel, (f"shards/{rec.scan_id}.heatmaps.npy" if cfg.heatmaps == "dense" else "")
 
-    ``built`` yields, for each vertebra still to build in ``decided``, what :func:`_build_samples` made of it.
+
+def _assemble(rec: ScanRecord, cfg: BuildConfig, scan: Scan, src_root: Path, out_root: Path, decided: list,
+              threads: int, centroids: dict[int, np.ndarray], skipped: list
+              ) -> tuple[np.ndarray | None, "RowWriter | OSError | None", list, list]:
+    """Build the scan's samples: (the uint16 shard array, its writer, index rows, dense heatmaps), in
+    vertebra order; every skip added to ``skipped``, in vertebra order.
+
+    A vertebra whose landmarks fall outside its crop box is skipped before its sample is rendered; one
+    whose sample holds non-finite values after. Each row goes to the shard's temporary file as soon as it
+    is rendered (:class:`RowWriter`); the writer is the OSError that stopped it, if one did.
     """
-    samples, rows, heat = [], [], []
+    fate: list = []  # per entry of decided: a skip, or (todo, plan, ijk, ras)
     for d in decided:
         if isinstance(d, dict):
-            skipped.append(d)
+            fate.append(d)
             continue
-        sample_affine, box, image_q = next(built)
-        if image_q is None:
-            skipped.append(_skip(rec, d.name, rec.ct, "the CT holds NaN or infinite values inside this vertebra's box"))
+        plan = plan_sample(scan.mask, scan.ct.affine_ras, d.label, margin_mm=cfg.margin_mm, shape=cfg.shape,
+                           slices=d.box_slices)
+        coords = _landmarks_in_sample(rec, cfg, d, plan.affine_ras)
+        fate.append(coords if isinstance(coords, dict) else (d, plan, *coords))
+    todo = [f for f in fate if not isinstance(f, dict)]
+    shard = np.empty((len(todo), *cfg.shape), dtype=np.uint16)
+    writer: RowWriter | OSError | None = None
+    if todo:
+        shard_rel, heat_rel = _shard_names(rec, cfg)
+        try:
+            claim(out_root, rec.scan_id, [shard_rel] + ([heat_rel] if heat_rel else []))  # the files are the build's
+            writer = RowWriter(out_root / shard_rel, shard)
+        except OSError as exc:
+            writer = exc
+    try:
+        bad = _render_samples(shard, scan.ct.array, scan.ct.affine_ras, [f[1] for f in todo], cfg, threads,
+                              scan.ct_ready, writer.put if isinstance(writer, RowWriter) else None)
+        scan.ct_ready()  # a CT cut short after the last vertebra is still refused, as when read whole
+    except BaseException:
+        if isinstance(writer, RowWriter):
+            writer.abort()
+        raise
+    nan_skip = {id(f): _skip(rec, f[0].name, rec.ct, "the CT holds NaN or infinite values inside this vertebra's box")
+                for f, n in zip(todo, bad) if n}
+    if nan_skip:  # rare: drop those rows (a copy of the rest)
+        shard = shard[[i for i, n in enumerate(bad) if not n]]
+    rows, heat = [], []
+    for f in fate:
+        if isinstance(f, dict) or id(f) in nan_skip:
+            skipped.append(nan_skip.get(id(f), f))
             continue
-        coords = _landmarks_in_sample(rec, cfg, d, sample_affine)
-        if isinstance(coords, dict):
-            skipped.append(coords)
-            continue
-        ijk, ras = coords
-        samples.append(image_q)
+        d, plan, ijk, ras = f
         if cfg.heatmaps == "dense":
             heat.append(gaussian_heatmaps(ijk, cfg.shape, cfg.sigma, cfg.heatmap_norm))
-        rows.append(_row(rec, d, ijk, ras, sample_affine, box, centroids.get(d.label), scan, src_root, len(rows)))
-    return samples, rows, heat
+        rows.append(_row(rec, d, ijk, ras, plan.affine_ras, plan.box, centroids.get(d.label), scan, src_root, len(rows)))
+    return (shard if rows else None), writer, rows, heat
 
 
-def _write_shards(rec: ScanRecord, out_root: Path, samples: list, heat: list, rows: list[dict], record: dict) -> list[dict]:
-    """Write the scan's shard (and dense heatmap shard) into ``record["files"]``; the rows, now naming their shard.
+def _write_shards(rec: ScanRecord, cfg: BuildConfig, out_root: Path, shard: np.ndarray | None,
+                  writer: "RowWriter | OSError | None", heat: list, rows: list[dict], record: dict) -> list[dict]:
+    """Finish the scan's shard (and write its dense heatmap shard) into ``record["files"]``; the rows, now
+    naming their shard.
 
     A write that fails leaves nothing behind, returns no rows, and marks the record for a retry.
     """
-    if not samples:
+    if shard is None:
+        if isinstance(writer, RowWriter):
+            writer.abort()  # every row was dropped
         return rows
-    shard_rel = f"shards/{checked_id(rec.scan_id)}.npy"  # guard: discovery refuses ids that are not safe file names
-    heat_rel = f"shards/{rec.scan_id}.heatmaps.npy" if heat else ""
+    shard_rel, heat_rel = _shard_names(rec, cfg)
     try:
-        claim(out_root, rec.scan_id, [shard_rel] + ([heat_rel] if heat else []))  # the files are the build's
-        digest, size = write_npy_atomic(out_root / shard_rel, np.stack(samples))
+        if isinstance(writer, OSError):
+            raise writer
+        digest, size = writer.commit(shard if shard is not writer.array else None)
         record["files"][shard_rel] = {"sha256": digest, "bytes": size}
         if heat:
             digest, size = write_npy_atomic(out_root / heat_rel, np.stack(heat))
@@ -350,16 +387,14 @@ def process_scan(
     # Which vertebrae to build: the checks that need no sample come first, in vertebra order.
     decided = [_decide(rec, cfg, scan, name, label, table, blocking.get(None, []) + blocking.get(name, []))
                for name, label in sorted(present.items(), key=lambda kv: sort_key(kv[1]))]
-    # The samples themselves, on ``threads`` threads (numpy releases the GIL in the resampling).
-    todo = [(d.label, d.box_slices) for d in decided if isinstance(d, _Todo)]
+    # The samples themselves, on ``threads`` threads (the resampling loops release the GIL).
     try:
-        built = iter(_build_samples(scan.ct.array, scan.ct.affine_ras, scan.mask, todo, cfg, threads, scan.ct_ready))
-        scan.ct_ready()  # a CT cut short after the last vertebra is still refused, as when read whole
+        shard, writer, rows, heat = _assemble(rec, cfg, scan, src_root, out_root, decided, threads, centroids,
+                                              record["skipped"])
     except ScanError as exc:  # the CT's voxels, read while the samples were built, are unreadable
         return {**record, "rows": [], "skipped": [_skip(rec, None, exc.file, exc.reason)], "notes": [], "findings": [],
                 "files": {}}
-    samples, rows, heat = _assemble(rec, cfg, scan, src_root, decided, built, centroids, record["skipped"])
-    record["rows"] = _write_shards(rec, out_root, samples, heat, rows, record)
+    record["rows"] = _write_shards(rec, cfg, out_root, shard, writer, heat, rows, record)
     record["seconds"] = round(time.perf_counter() - t0, 3)
     return record
 

@@ -12,12 +12,16 @@ The steps, each a small function:
 2. :func:`sample_affine` -- a world-aligned grid of ``shape`` voxels (axes
    ``"SPL"``) tiling that box exactly; spacing differs per axis and sample.
 3. :func:`resample` -- one trilinear interpolation of the original CT at the
-   output voxel centres, air (-1024 HU) outside the scan. A separable path is
-   used when the source grid is axis-aligned with the output (most CT: 9 ms
-   vs 97 ms for ``scipy.ndimage.map_coordinates`` at 72x128x128); oblique
-   sources go through SimpleITK's ``ResampleImageFilter`` on the cropped
-   source block (3-4x faster than ``scipy.ndimage.affine_transform``, the
-   same values). Both paths give the same trilinear values.
+   output voxel centres, air (-1024 HU) outside the scan, by a compiled loop
+   over the cropped source block (:mod:`alcpp_data.samples.trilinear`), for
+   axis-aligned and oblique grids alike: 6-9 ms a 72x128x128 vertebra, against
+   about 20 ms for SimpleITK's ``ResampleImageFilter`` and 70 ms for
+   ``scipy.ndimage.affine_transform`` on oblique grids (bench/README.md).
+   ``method="separable"`` (three 1D passes, axis-aligned grids only) and
+   ``method="sitk"`` stay as references; every path gives the same trilinear
+   values to float32 rounding. The build stores :func:`render_quantized`, the
+   same loop with the window and quantisation fused into it, bit for bit
+   ``quantize(render_sample(...).image)``.
 4. :func:`window` -- clip to [-200, 600] HU and scale to [0, 1] (eq. 2).
    ``window_order="after"`` (the default) windows the resampled HU;
    ``"before"`` windows the source block that step 3 reads
@@ -60,6 +64,7 @@ __all__ = [
     "source_bounds",
     "resample",
     "sitk_index_transform",
+    "render_quantized",
     "window",
     "map_points",
     "points_inside",
@@ -208,15 +213,32 @@ def resample(
     affine_src_ras, affine_out_ras : (4, 4) index -> RAS mm of source and output
     shape_out : output shape
     cval : value of the space outside the source (air, -1024 HU)
-    method : ``"auto"`` (separable when the grids are axis-aligned), ``"separable"``
-        or ``"general"``
+    method : ``"auto"`` or ``"general"`` (the compiled trilinear loop, any grids), ``"separable"``
+        (three 1D passes; axis-aligned grids only) or ``"sitk"`` (SimpleITK's ``ResampleImageFilter``);
+        the last two are kept as references and benchmark peers
 
     Returns
     -------
     (shape_out) float32 array. Between the outermost source voxel centre and
     the space beyond, values blend linearly towards ``cval``.
     """
+    block, lin, off_block, perm_diag = _source_and_map(src, affine_src_ras, affine_out_ras, shape_out, cval, method)
     shape_out = tuple(int(s) for s in shape_out)
+    if perm_diag is not None:
+        return _resample_separable(block, perm_diag, off_block, shape_out)
+    if method == "sitk":
+        return _resample_sitk(block, lin, off_block, shape_out, cval)
+    return _resample_general(block, lin, off_block, shape_out)
+
+
+_METHODS = ("auto", "separable", "general", "sitk")
+
+
+def _source_and_map(src, affine_src_ras, affine_out_ras, shape_out, cval, method):
+    """The source block a resampling reads, its index map ``lin``, ``off_block``, and (for
+    ``method="separable"`` only) the separable decomposition, else None."""
+    if method not in _METHODS:
+        raise ValueError(f"method must be one of {_METHODS}, got {method!r}")
     if src.flags.f_contiguous and not src.flags.c_contiguous:
         # NIfTI arrays are Fortran-ordered: work on the C-ordered transposed view (axes reversed)
         # so that block copies and 1D passes walk memory in order.
@@ -226,17 +248,26 @@ def resample(
     lin, off = m[:3, :3], m[:3, 3]
     lo, hi = source_bounds(affine_src_ras, affine_out_ras, shape_out)
     block = _source_block(src, lo, hi, cval)
-    off_block = off - lo
-    perm_diag = signed_permutation(lin) if method in ("auto", "separable") else None
+    perm_diag = signed_permutation(lin) if method == "separable" else None
     if method == "separable" and perm_diag is None:
         raise ValueError("source and output grids are not axis-aligned; use method='general'")
-    if perm_diag is not None:
-        return _resample_separable(block, perm_diag, off_block, shape_out)
-    return _resample_oblique(block, lin, off_block, shape_out, cval)
+    return block, lin, off - lo, perm_diag
 
 
-#: Threads SimpleITK uses for one oblique resampling. The build already runs two sample threads per process
-#: (SimpleITK releases the GIL); one thread each was fastest there (bench/README.md, "oblique").
+def _resample_general(block: np.ndarray, lin: np.ndarray, off_block: np.ndarray, shape_out: tuple[int, int, int]
+                      ) -> np.ndarray:
+    """Trilinear values of ``block`` at ``lin @ ijk + off_block`` for every output index (compiled loop).
+
+    The block holds every interpolation stencil (:func:`source_bounds` pads it, with ``cval`` beyond the
+    scan), so the values equal trilinear interpolation of the source extended with ``cval``.
+    """
+    from alcpp_data.samples.trilinear import trilinear
+
+    return trilinear(block, lin, off_block, shape_out)
+
+
+#: Threads SimpleITK uses for one resampling with ``method="sitk"`` (the reference peer; the build's oblique
+#: path is the compiled loop). One thread each was fastest in the build's two sample threads (bench/README.md).
 SITK_THREADS = 1
 
 
@@ -255,8 +286,8 @@ def sitk_index_transform(lin: np.ndarray, off: np.ndarray) -> tuple[tuple[float,
     return tuple((rev @ lin @ rev).ravel().tolist()), tuple((rev @ off).tolist())
 
 
-def _resample_oblique(block: np.ndarray, lin: np.ndarray, off_block: np.ndarray, shape_out: tuple[int, int, int],
-                      cval: float) -> np.ndarray:
+def _resample_sitk(block: np.ndarray, lin: np.ndarray, off_block: np.ndarray, shape_out: tuple[int, int, int],
+                   cval: float) -> np.ndarray:
     """Trilinear values of ``block`` at ``lin @ ijk + off_block`` for every output index, by SimpleITK.
 
     The block holds every interpolation stencil (:func:`source_bounds` pads it, with ``cval`` beyond the
@@ -367,6 +398,25 @@ def render_sample(ct: np.ndarray, affine_ras: np.ndarray, plan: SamplePlan, *,
     fill = float(window(np.full(1, AIR_HU, dtype=np.float32), *window_hu)[0])
     image = resample(block, affine_block, plan.affine_ras, plan.shape, cval=fill)
     return Sample(image=image, affine_ras=plan.affine_ras, box=plan.box)
+
+
+def render_quantized(ct: np.ndarray, affine_ras: np.ndarray, plan: SamplePlan, *,
+                     window_hu: tuple[float, float] = WINDOW_HU, window_order: str = "after",
+                     out: np.ndarray | None = None) -> tuple[np.ndarray, int]:
+    """The stored form of :func:`render_sample`: ``quantize(render_sample(...).image)``, bit for bit.
+
+    Returns (the (plan.shape) uint16 image, the number of its voxels that are not finite there, stored
+    as 0). ``out``: a C-ordered uint16 array of the plan's shape to write into (a row of a shard). With
+    ``window_order="after"`` the window and quantisation are fused into the resampling's last pass
+    (:mod:`alcpp_data.samples.trilinear`): no float32 image is kept.
+    """
+    from alcpp_data.samples.trilinear import trilinear_window_quantize, window_quantize
+
+    if window_order == "after":
+        block, lin, off_block, _ = _source_and_map(ct, affine_ras, plan.affine_ras, plan.shape, AIR_HU, "general")
+        return trilinear_window_quantize(block, lin, off_block, plan.shape, window_hu, out=out)
+    image = render_sample(ct, affine_ras, plan, window_hu=window_hu, window_order=window_order).image
+    return window_quantize(image, (0.0, 1.0), out=out)  # the identity window: quantize(image) exactly
 
 
 def make_sample(

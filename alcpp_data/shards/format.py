@@ -30,11 +30,13 @@ import hashlib
 import io
 import json
 import os
+import threading
 from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
 
 import numpy as np
 
-from alcpp_data.io.atomic import replacing
+from alcpp_data.io.atomic import replacing, temp_path
 from alcpp_data.io.names import id_problem, show_id
 
 __all__ = [
@@ -46,6 +48,7 @@ __all__ = [
     "sha256_fileobj",
     "npy_header",
     "write_npy_atomic",
+    "RowWriter",
     "quantize",
     "dequantize",
     "open_shard",
@@ -187,6 +190,119 @@ def write_npy_atomic(path: str | os.PathLike, array: np.ndarray) -> tuple[str, i
                 os.fsync(fh.fileno())
             hashed.result()
     return h.hexdigest(), len(header) + body.nbytes
+
+
+class RowWriter:
+    """One ``.npy`` shard written row by row while its rows are still being built, then renamed into place.
+
+    ``array`` is the (n, ...) C-ordered array the rows are built into. :meth:`put` writes row ``i`` to
+    the temporary file at its own offset (rows may come in any order, from any thread); a background thread
+    syncs what is written so far to disk while the other rows are built, so that :meth:`commit` only
+    waits for the last of it. The file is byte-for-byte what :func:`write_npy_atomic` writes for the
+    final array, with the same guarantees: under a temporary name until complete and synced, the sha256
+    taken from memory, nothing left behind on failure (:meth:`abort`, or an error in :meth:`commit`).
+
+    Measured in the build of a 17-vertebra scan (40 MB of samples): the sync at the end was about a
+    quarter of the scan's time when the shard was written whole after its last row (bench/README.md).
+    """
+
+    def __init__(self, path: str | os.PathLike, array: np.ndarray):
+        if not (array.ndim >= 1 and array.flags.c_contiguous) or array.dtype.hasobject:
+            raise ValueError(f"{path}: rows need a C-ordered array of plain values, got {array.dtype} {array.shape}")
+        self.path = Path(path)
+        self.array = array
+        self._header = npy_header(array)
+        self._row_bytes = array[0].nbytes if len(array) else 0
+        self._error: OSError | None = None
+        self._dirty = threading.Event()
+        self._closing = False
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._tmp = temp_path(self.path)
+        self._fd = os.open(self._tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | getattr(os, "O_CLOEXEC", 0), 0o666)
+        try:
+            os.pwrite(self._fd, self._header, 0)
+        except OSError:
+            self.abort()
+            raise
+        self._syncer = threading.Thread(target=self._sync_loop, name="alcpp-shard-sync", daemon=True)
+        self._syncer.start()
+
+    def _sync_loop(self) -> None:
+        while True:
+            self._dirty.wait()
+            if self._closing:
+                return
+            self._dirty.clear()
+            try:
+                os.fdatasync(self._fd)
+            except OSError as exc:
+                self._error = self._error or exc
+                return
+
+    def put(self, i: int) -> None:
+        """Write row ``i`` of the array (finished) to the file. An error is kept and raised by :meth:`commit`."""
+        if self._error is not None:
+            return
+        try:
+            row = memoryview(self.array[i].reshape(-1)).cast("B")
+            offset = len(self._header) + i * self._row_bytes
+            while row:  # pwrite may write less than asked
+                n = os.pwrite(self._fd, row, offset)
+                row, offset = row[n:], offset + n
+        except OSError as exc:
+            self._error = self._error or exc
+            return
+        self._dirty.set()
+
+    def _stop_syncer(self) -> None:
+        self._closing = True
+        self._dirty.set()
+        self._syncer.join()
+
+    def commit(self, array: np.ndarray | None = None) -> tuple[str, int]:
+        """Finish the file and rename it into place. Returns (sha256 of the file, bytes).
+
+        ``array``: the array to store instead, when rows were dropped after they were written (the file is
+        then rewritten whole). Every row must have been :meth:`put` otherwise.
+        """
+        try:
+            self._stop_syncer()
+            if self._error is not None:
+                raise self._error
+            final = self.array if array is None else np.require(array, requirements="C")
+            if final is not self.array:
+                os.ftruncate(self._fd, 0)
+                self._header = npy_header(final)
+                body = memoryview(final.reshape(-1)).cast("B")
+                os.pwrite(self._fd, self._header, 0)
+                off = len(self._header)
+                while body:
+                    n = os.pwrite(self._fd, body, off)
+                    body, off = body[n:], off + n
+            body = memoryview(final.reshape(-1)).cast("B")
+            size = len(self._header) + body.nbytes
+            os.ftruncate(self._fd, size)
+            h = hashlib.sha256(self._header)
+            with ThreadPoolExecutor(max_workers=1, thread_name_prefix="alcpp-sha256") as pool:
+                hashed = pool.submit(h.update, body)  # from memory, while the last rows reach the disk
+                os.fsync(self._fd)
+                hashed.result()
+            os.close(self._fd)
+            self._fd = -1
+            os.replace(self._tmp, self.path)
+            return h.hexdigest(), size
+        except BaseException:
+            self.abort()
+            raise
+
+    def abort(self) -> None:
+        """Remove the temporary file (the real name is never touched)."""
+        if self._syncer.is_alive() if hasattr(self, "_syncer") else False:
+            self._stop_syncer()
+        if self._fd >= 0:
+            os.close(self._fd)
+            self._fd = -1
+        self._tmp.unlink(missing_ok=True)
 
 
 def quantize(image: np.ndarray) -> np.ndarray:
