@@ -56,6 +56,7 @@ from alcpp_data.build.workers import run_pool
 from alcpp_data.io.atomic import temp_path
 from alcpp_data.io.nifti import BufferPool
 from alcpp_data.io.verse import Discovery, ScanRecord, find_scans
+from alcpp_data.samples.trilinear import warm_up
 from alcpp_data.shards.index import read_manifest
 
 __all__ = ["BuildReport", "build_dataset", "progress_bar"]
@@ -113,6 +114,8 @@ def _run_scans(args: list, jobs: int, done: Callable[[dict], None], log: Callabl
     """
     workers = min(jobs, len(args))
     threads = _sample_threads(workers)
+    if args:
+        warm_up()  # the resampling loops compiled (or loaded from numba's cache) once, before any fork
     if workers <= 1:
         buffers = BufferPool()
         for a in args:

@@ -28,7 +28,7 @@ from typing import Sequence
 
 import numpy as np
 
-__all__ = ["check_stencils", "trilinear", "trilinear_window_quantize", "window_quantize"]
+__all__ = ["check_stencils", "trilinear", "trilinear_window_quantize", "window_quantize", "warm_up"]
 
 def _compile():
     """The compiled loops (:mod:`alcpp_data.samples._kernels`), imported on first use."""
@@ -130,3 +130,12 @@ def window_quantize(image_hu: np.ndarray, window_hu: tuple[float, float], *, out
     nonfinite = _compile()[2](image_hu, lo, scale, out)
     return out, int(nonfinite)
 
+
+def warm_up() -> None:
+    """Compile the loops now (or load them from numba's cache): once in a parent process before it forks
+    workers, instead of once in every worker (about 2.5 s of compiling on a fresh install, 0.4 s to load)."""
+    block = np.zeros((2, 2, 2), np.float32)
+    lin, off = np.zeros((3, 3)), np.zeros(3)
+    trilinear(block, lin, off, (1, 1, 1))
+    trilinear_window_quantize(block, lin, off, (1, 1, 1), (0.0, 1.0))
+    window_quantize(block, (0.0, 1.0))

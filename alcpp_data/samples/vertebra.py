@@ -165,9 +165,11 @@ def sample_affine(box: VertebraBox, shape: Sequence[int] = SAMPLE_SHAPE, codes: 
 def _source_block(src: np.ndarray, lo: np.ndarray, hi: np.ndarray, cval: float) -> np.ndarray:
     """``src[lo:hi]`` as float32, filled with ``cval`` where the range leaves the array."""
     shape = hi - lo
-    out = np.full(tuple(shape), cval, dtype=np.float32)
     a = np.maximum(lo, 0)
     b = np.minimum(hi, src.shape)
+    if np.all(a == lo) and np.all(b == hi):  # wholly inside: no fill (about half the copy's time)
+        return src[tuple(slice(x, y) for x, y in zip(lo, hi))].astype(np.float32)
+    out = np.full(tuple(shape), cval, dtype=np.float32)
     if np.all(b > a):
         out[tuple(slice(x - l, y - l) for x, y, l in zip(a, b, lo))] = src[tuple(slice(x, y) for x, y in zip(a, b))]
     return out
