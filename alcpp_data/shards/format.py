@@ -192,6 +192,9 @@ def write_npy_atomic(path: str | os.PathLike, array: np.ndarray) -> tuple[str, i
     return h.hexdigest(), len(header) + body.nbytes
 
 
+_fdatasync = getattr(os, "fdatasync", os.fsync)  # macOS has no fdatasync
+
+
 class RowWriter:
     """One ``.npy`` shard written row by row while its rows are still being built, then renamed into place.
 
@@ -234,7 +237,7 @@ class RowWriter:
                 return
             self._dirty.clear()
             try:
-                os.fdatasync(self._fd)
+                _fdatasync(self._fd)
             except OSError as exc:
                 self._error = self._error or exc
                 return
