@@ -97,6 +97,24 @@ def test_a_landmark_file_beside_the_mask_is_never_written_over(trained, tree):
     assert not proposal_path(todo.scan_id, todo.mask).exists()
 
 
+def test_a_scan_table_naming_a_landmark_file_not_yet_made_gets_a_proposal(trained, tree, tmp_path):
+    """predict, propose and status answer "annotated?" the same way (proposals.tree.has_landmarks): a table row
+    naming the landmark file the annotator will save is not annotated yet; a row whose file exists is."""
+    from alcpp_data.proposals.tree import has_landmarks
+
+    src, (todo, annotated) = tree
+    table = tmp_path / "scans.csv"
+    later = tmp_path / "later" / f"{todo.scan_id}_landmarks.mrk.json"
+    table.write_text("subject,ct,mask,landmarks\n"
+                     f"{todo.subject},{todo.ct},{todo.mask},{later}\n"
+                     f"{annotated.subject},{annotated.ct},{annotated.mask},{annotated.landmarks}\n")
+    recs = {r.scan_id: r for r in find_scans(table).scans}
+    assert [has_landmarks(recs[todo.scan_id]), has_landmarks(recs[annotated.scan_id])] == [False, True]
+    rep = predict_tree(trained["ckpt"], table, device="cpu", progress=False)
+    assert [sid for sid, _, _ in rep.written] == [todo.scan_id] and rep.annotated == [annotated.scan_id]
+    assert not later.exists()  # the proposal goes beside the mask, never to the landmark file's name
+
+
 def test_cli_tree_mode_prints_the_scan_notes_and_exit_statuses(trained, tree, capsys):
     src, (todo, _) = tree
     # qform 40 mm off the sform: the reader keeps the sform and notes it; predict must print that note

@@ -51,6 +51,28 @@ def test_trilinear_equals_float64_interpolation_to_float32_rounding(dtype, seed)
     assert np.abs(out - ref).max() <= ulp  # one rounding to float32 (a float64 evaluation)
 
 
+@pytest.mark.parametrize("perm", [(0, 1, 2), (2, 0, 1), (1, 2, 0), (2, 1, 0)])
+@pytest.mark.parametrize("signs", [(1, 1, 1), (-1, 1, -1)])
+def test_axis_aligned_maps_take_the_plane_loop_and_equal_float64_interpolation(perm, signs):
+    """Output axes along source axes (any permutation, flips, up- and downsampling): the plane-by-plane loop
+    gives the float64 trilinear values to float32 rounding, and its fused form quantize(window(...)) exactly."""
+    rng = np.random.default_rng(sum(perm) + signs[0])
+    block = rng.uniform(-1024, 1500, size=(30, 32, 34)).astype(np.float32)
+    shape_out = (17, 21, 12)
+    steps = np.array([0.35, 1.3, 0.9])  # up-, down- and in-between sampling
+    lin = np.zeros((3, 3))
+    for k, s in enumerate(perm):
+        lin[s, k] = signs[k] * steps[k]
+    corners = np.array(np.meshgrid(*[(0, n - 1) for n in shape_out], indexing="ij")).reshape(3, -1)
+    off = -(lin @ corners).min(axis=1) + rng.uniform(0.05, 0.95, size=3)
+    assert T._aligned_tables(lin, off, shape_out) is not None
+    out = T.trilinear(block, lin, off, shape_out)
+    ref = _reference(block, lin, off, shape_out)
+    assert np.abs(out - ref).max() <= float(np.spacing(np.float32(1500)))
+    q, bad = T.trilinear_window_quantize(block, lin, off, shape_out, (-200.0, 600.0))
+    assert bad == 0 and np.array_equal(q, quantize(window(out)))
+
+
 def test_whole_voxel_shifts_and_flips_give_source_voxels_exactly():
     rng = np.random.default_rng(3)
     block = rng.normal(0, 300, size=(8, 9, 10)).astype(np.float32)

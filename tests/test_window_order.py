@@ -123,8 +123,17 @@ def test_window_order_goes_build_to_manifest_to_predict(phantom, monkeypatch):
     np.testing.assert_array_equal(np.asarray(s["image"][0]), dequantize(quantize(want)))
 
     run = train(tmp / "before", tmp / "run", TrainConfig(width=2, max_steps=1, device="cpu", progress=False), log=lambda m: None)
-    seen = []
-    real = vertebra.make_sample
-    monkeypatch.setattr(vertebra, "make_sample", lambda *a, **k: (seen.append(k.get("window_order")), real(*a, **k))[1])
+    seen, images = [], {}
+    real = vertebra.render_quantized
+
+    def spy(ct, affine, plan, **k):
+        seen.append(k.get("window_order"))
+        out = real(ct, affine, plan, **k)
+        images[plan.box.label] = out[0].copy()
+        return out
+
+    monkeypatch.setattr(vertebra, "render_quantized", spy)
     predict_scan(run.last, rec.ct, rec.mask, device="cpu")
     assert seen and set(seen) == {"before"}
+    # what predict fed the net is, bit for bit, what training read for that vertebra
+    np.testing.assert_array_equal(dequantize(images[label]), np.asarray(s["image"][0]))

@@ -43,6 +43,7 @@ __all__ = [
     "ScanError",
     "MaskNumberingError",
     "read_scan",
+    "read_scan_header",
     "load_mask",
     "read_mask",
     "label_centroids_ras",
@@ -385,6 +386,30 @@ def read_scan(ct_path: Path, mask_path: Path, label_map: str, *, buffers: Buffer
         if taken is not None:
             wait([mask_future])  # every buffer the mask thread took is listed before this returns
             taken.extend(mask_taken)
+
+
+def read_scan_header(ct_path: Path, mask_path: Path, label_map: str) -> Scan:
+    """:func:`read_scan` with the CT's header standing in for the CT: its grid (``read_grid``: shape, affine,
+    header notes; no voxels) and the mask read onto it, with its label boxes.
+
+    The same refusals in the same order as :func:`read_scan` (header shapes, the CT, the mask, grids that
+    differ), each a :class:`ScanError` naming its file; what the CT's voxels would tell (an implausible or
+    unscaled CT) is not looked at. For a worklist over many scans, where reading every CT would dominate.
+    """
+    from alcpp_data.io.nifti import read_grid  # the grid read_image would give, from the header alone
+
+    ct_path, mask_path = Path(ct_path), Path(mask_path)
+    _shapes_agree(ct_path, mask_path)
+    try:
+        grid = read_grid(ct_path)
+    except ImageReadError as exc:
+        raise ScanError(ct_path, _reason(exc)) from None
+    try:
+        mask, mask_aff, slices, mask_notes = read_mask(mask_path, label_map)
+    except ImageReadError as exc:
+        raise ScanError(mask_path, _reason(exc)) from None
+    mask, slices = _onto_ct_grid(grid, ct_path, mask, mask_aff, mask_path, slices)  # type: ignore[arg-type]
+    return Scan(ct=grid, mask=mask, slices=slices, notes=tuple(grid.notes) + tuple(mask_notes))  # type: ignore[arg-type]
 
 
 def _read_streaming(ct_path: Path, mask_path: Path, label_map: str, buffers: BufferPool | None,

@@ -26,7 +26,7 @@ from alcpp_data.labels.frame import (
 )
 from alcpp_data.labels.sop import Sop
 
-__all__ = ["geometry_rules", "neighbour_rules"]
+__all__ = ["DISTANCE_PAIRS", "geometry_rules", "neighbour_rules"]
 
 _PARTNER = {"C": "F", "F": "C", "D": "E", "E": "D"}
 _TRANSITIONAL = ("T13", "L6")
@@ -325,7 +325,15 @@ def _superior_inferior(v: VertebraPoints, frame: CheckFrame, emit: Emitter, sop:
                 v.blamed.add("G")
 
 
-_PAIRS = (("A", "B", "A-B"), ("B", "G", "B-G"), ("C", "F", "C-F"), ("C", "D", "pedicle"), ("F", "E", "pedicle"))
+#: The SOP's per-level distance columns (``[levels]`` of sop/landmarks.toml) and the landmark pairs each
+#: one measures; the report plots the same distances.
+DISTANCE_PAIRS: dict[str, tuple[tuple[str, str], ...]] = {
+    "A-B": (("A", "B"),),
+    "B-G": (("B", "G"),),
+    "C-F": (("C", "F"),),
+    "pedicle": (("C", "D"), ("F", "E")),
+}
+_PAIRS = tuple((p, q, column) for column, pairs in DISTANCE_PAIRS.items() for p, q in pairs)
 _PAIR_WORDS = {
     "A-B": "the body's antero-posterior depth",
     "B-G": "about half the body's posterior height",

@@ -205,16 +205,23 @@ def _predict_chunk(model, scan, chunk: list[int], cfg: dict, shape: tuple[int, .
     Peak heights are divided by ``target_peak`` (the checkpoint's ``targets.peak``), so they are in peak-1
     units whether the net learned peak-1 or eq. 3 density targets.
     """
-    from alcpp_data.samples.vertebra import make_sample
+    from alcpp_data.samples.vertebra import plan_sample, render_quantized
+    from alcpp_data.shards.format import dequantize
 
-    samples = []
+    # The image the net sees is the one training read: the stored uint16 sample (render_quantized, as build
+    # writes it) decoded as ShardDataset decodes it, so training and prediction inputs agree bit for bit.
+    samples, images = [], []
     for label in chunk:
-        samples.append(
-            make_sample(scan.ct.array, scan.ct.affine_ras, scan.mask, label, margin_mm=float(cfg["margin_mm"]), shape=shape,
-                        window_hu=tuple(cfg["window_hu"]), slices=scan.slices[label],
-                        window_order=str(cfg.get("window_order", "after")))
-        )
-    x = to_input(torch.from_numpy(np.stack([s.image for s in samples])), dev, channels_last)
+        plan = plan_sample(scan.mask, scan.ct.affine_ras, label, margin_mm=float(cfg["margin_mm"]), shape=shape,
+                           slices=scan.slices[label])
+        q, bad = render_quantized(scan.ct.array, scan.ct.affine_ras, plan, window_hu=tuple(cfg["window_hu"]),
+                                  window_order=str(cfg.get("window_order", "after")))
+        if bad:
+            result.problems.append(f"{result.mask}: {name_of(label)}: the CT holds NaN or infinite values in its box "
+                                   f"({bad} voxels set to 0); its landmarks may be off")
+        samples.append(plan)
+        images.append(dequantize(q))
+    x = to_input(torch.from_numpy(np.stack(images)), dev, channels_last)
     with torch.no_grad(), torch.autocast(dev.type, dtype=dtype, enabled=dtype is not None):
         out = model(x)
     ijk, peaks = decode_heatmaps_torch(out.float(), method)
@@ -342,17 +349,6 @@ class TreeReport:
     scans: int = 0  # scans discovery found
 
 
-def _annotation_beside(scan_id: str, mask: Path) -> Path | None:
-    """A landmark file (any of the names discovery reads) beside the mask, whatever discovery found."""
-    from alcpp_data.io.verse import LANDMARK_SUFFIXES
-
-    for suffix in LANDMARK_SUFFIXES:
-        p = mask.parent / f"{scan_id}{suffix}"
-        if p.exists():
-            return p
-    return None
-
-
 def predict_tree(
     checkpoint: str | os.PathLike,
     src: str | os.PathLike,
@@ -380,6 +376,7 @@ def predict_tree(
     from alcpp_data.io.progress import progress as progress_bar
     from alcpp_data.io.verse import find_scans
     from alcpp_data.proposals.document import write_proposal
+    from alcpp_data.proposals.tree import has_landmarks
 
     dev = resolve_device(str(device))
     model, ckpt = load_checkpoint(Path(checkpoint), dev)
@@ -390,7 +387,7 @@ def predict_tree(
     for rec in found.scans:
         if rec.mask is None:
             report.failed.append((rec.ct, "no vertebra mask found for this scan; not proposed"))
-        elif rec.landmarks is not None or _annotation_beside(rec.scan_id, rec.mask) is not None:
+        elif has_landmarks(rec):
             report.annotated.append(rec.scan_id)
         else:
             todo.append(rec)

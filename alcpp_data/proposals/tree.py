@@ -65,8 +65,14 @@ def landmark_target(rec: ScanRecord) -> Path | None:
 
 
 def has_landmarks(rec: ScanRecord) -> bool:
-    """Whether the scan has a landmark file (a scan table may name one that is not there yet)."""
-    return rec.landmarks is not None and os.path.lexists(rec.landmarks)
+    """Whether the scan has been annotated: the landmark file discovery paired with it exists (a scan table
+    may name one that is not there yet), or a landmark file of a name discovery reads lies beside its mask
+    (hand work that a scan table does not point at). ``propose``, ``predict`` and ``status`` all ask this."""
+    if rec.landmarks is not None and os.path.lexists(rec.landmarks):
+        return True
+    if rec.mask is None:
+        return False
+    return any(os.path.lexists(rec.mask.parent / f"{checked_id(rec.scan_id)}{suffix}") for suffix in LANDMARK_SUFFIXES)
 
 
 @dataclass

@@ -20,7 +20,7 @@ from alcpp_data.geometry import axcodes_to_matrix, world_to_index
 from alcpp_data.io.atomic import replacing
 from alcpp_data.samples.vertebra import resample
 
-__all__ = ["VIEWS", "SliceView", "world_slice", "label_colors", "save_figure"]
+__all__ = ["VIEWS", "SliceView", "slice_affine", "world_slice", "label_colors", "save_figure"]
 
 #: For each view: (normal axis code, row direction code, column direction code).
 VIEWS = {
@@ -54,6 +54,25 @@ class SliceView:
         return (-0.5, cols - 0.5, rows - 0.5, -0.5)
 
 
+def slice_affine(center_ras_mm, view: str, *, half_size_mm: float | tuple[float, float] = 40.0,
+                 pixel_mm: float = 0.5) -> tuple[np.ndarray, int, int]:
+    """The grid of a world-aligned slice picture: (affine (4, 4) mapping (0, row, col) -> RAS mm, rows, cols).
+
+    ``center_ras_mm`` (3,) sits at the picture centre; ``view`` one of :data:`VIEWS`; ``half_size_mm``
+    half the picture height and width (one value or (rows, cols)); ``pixel_mm`` the pixel size.
+    """
+    if view not in VIEWS:
+        raise ValueError(f"view must be one of {sorted(VIEWS)}, got {view!r}")
+    hr, hc = (half_size_mm, half_size_mm) if np.isscalar(half_size_mm) else half_size_mm
+    rows, cols = int(round(2 * hr / pixel_mm)) + 1, int(round(2 * hc / pixel_mm)) + 1
+    dirs = axcodes_to_matrix("".join(VIEWS[view]))
+    center = np.asarray(center_ras_mm, dtype=np.float64).reshape(3)
+    aff = np.eye(4)
+    aff[:3, :3] = dirs * pixel_mm
+    aff[:3, 3] = center - dirs[:, 1] * pixel_mm * (rows - 1) / 2 - dirs[:, 2] * pixel_mm * (cols - 1) / 2
+    return aff, rows, cols
+
+
 def world_slice(
     volume: np.ndarray,
     affine_ras: np.ndarray,
@@ -74,17 +93,8 @@ def world_slice(
     half_size_mm : half the picture height and width (one value or (rows, cols))
     pixel_mm : pixel size
     """
-    if view not in VIEWS:
-        raise ValueError(f"view must be one of {sorted(VIEWS)}, got {view!r}")
-    hr, hc = (half_size_mm, half_size_mm) if np.isscalar(half_size_mm) else half_size_mm
-    rows, cols = int(round(2 * hr / pixel_mm)) + 1, int(round(2 * hc / pixel_mm)) + 1
-    dirs = axcodes_to_matrix("".join(VIEWS[view]))
+    aff, rows, cols = slice_affine(center_ras_mm, view, half_size_mm=half_size_mm, pixel_mm=pixel_mm)
     center = np.asarray(center_ras_mm, dtype=np.float64).reshape(3)
-    aff = np.eye(4)
-    aff[:3, 0] = dirs[:, 0] * pixel_mm
-    aff[:3, 1] = dirs[:, 1] * pixel_mm
-    aff[:3, 2] = dirs[:, 2] * pixel_mm
-    aff[:3, 3] = center - dirs[:, 1] * pixel_mm * (rows - 1) / 2 - dirs[:, 2] * pixel_mm * (cols - 1) / 2
     img = resample(volume, affine_ras, aff, (1, rows, cols), cval=cval)[0]
     return SliceView(view, img, aff, center)
 

@@ -17,6 +17,7 @@ import numpy as np
 
 from alcpp_data.anatomy.landmarks import LETTERS
 from alcpp_data.anatomy.vertebrae import sort_key
+from alcpp_data.labels.geometry_rules import DISTANCE_PAIRS
 from alcpp_data.labels.sop import Sop
 
 __all__ = ["COLUMNS", "PAIRS", "Measure", "vertebra_measures", "next_b_measures", "measure_all", "plot_distances",
@@ -24,13 +25,8 @@ __all__ = ["COLUMNS", "PAIRS", "Measure", "vertebra_measures", "next_b_measures"
 
 #: Columns in the order the report shows them (the issue's order).
 COLUMNS: tuple[str, ...] = ("A-B", "C-F", "B-G", "pedicle", "next-B")
-#: The landmark pairs of each within-vertebra column (as the SOP defines them).
-PAIRS: dict[str, tuple[tuple[str, str], ...]] = {
-    "A-B": (("A", "B"),),
-    "C-F": (("C", "F"),),
-    "B-G": (("B", "G"),),
-    "pedicle": (("C", "D"), ("F", "E")),
-}
+#: The landmark pairs of each within-vertebra column, in the report's order (the SOP's, from its rules).
+PAIRS: dict[str, tuple[tuple[str, str], ...]] = {c: DISTANCE_PAIRS[c] for c in COLUMNS if c in DISTANCE_PAIRS}
 _TRANSITIONAL = ("T13", "L6")
 
 

@@ -25,7 +25,7 @@ import numpy as np
 
 from alcpp_data.anatomy.landmarks import LETTERS
 from alcpp_data.io.atomic import replacing
-from alcpp_data.qc.draw import VIEWS, world_slice
+from alcpp_data.qc.draw import VIEWS, slice_affine, world_slice
 
 __all__ = ["RENDER_VERSION", "THUMB_PX", "ViewSpec", "views_for", "slice_geometry", "picture_key", "render_view",
            "overlay", "orientation_letters", "PictureCache", "picture_entry"]
@@ -94,18 +94,9 @@ def views_for(points_ras_mm: np.ndarray | None, lo_ras_mm, hi_ras_mm, *, long_px
 
 
 def slice_geometry(spec: ViewSpec) -> tuple[np.ndarray, int, int]:
-    """(affine (4, 4) mapping (0, row, col) -> RAS mm, rows, cols) of the picture ``spec`` describes,
-    the grid :func:`alcpp_data.qc.draw.world_slice` samples (a test keeps the two equal)."""
-    from alcpp_data.geometry import axcodes_to_matrix
-
-    hr, hc = spec.half_mm
-    rows, cols = int(round(2 * hr / spec.pixel_mm)) + 1, int(round(2 * hc / spec.pixel_mm)) + 1
-    dirs = axcodes_to_matrix("".join(VIEWS[spec.view]))
-    aff = np.eye(4)
-    aff[:3, :3] = dirs * spec.pixel_mm
-    centre = np.asarray(spec.center_ras_mm, dtype=np.float64)
-    aff[:3, 3] = centre - dirs[:, 1] * spec.pixel_mm * (rows - 1) / 2 - dirs[:, 2] * spec.pixel_mm * (cols - 1) / 2
-    return aff, rows, cols
+    """(affine (4, 4) mapping (0, row, col) -> RAS mm, rows, cols) of the picture ``spec`` describes: the
+    grid :func:`alcpp_data.qc.draw.world_slice` samples (:func:`alcpp_data.qc.draw.slice_affine`)."""
+    return slice_affine(spec.center_ras_mm, spec.view, half_size_mm=spec.half_mm, pixel_mm=spec.pixel_mm)
 
 
 def picture_key(identity: str, spec: ViewSpec, style: str = "") -> str:

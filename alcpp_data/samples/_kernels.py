@@ -110,3 +110,77 @@ def interp_wq(flat, st0, st1, lin, off, lo, scale, out):
 @numba.njit(**_OPTS)
 def wq(image, lo, scale, out):
     return _quantize_row(image.reshape(-1), lo, scale, out.reshape(-1))
+
+
+# ----------------------------------------------------------------------------- axis-aligned grids, plane by plane
+#
+# When each output axis runs along one source axis, the trilinear value factors: blend along source axes 2
+# then 1 within a source plane (axis 0 fixed), then along axis 0 between two such planes. The operations and
+# their order are those of _value, but each plane is computed once and shared by every output plane that
+# lies between it and the next: about 2.4x fewer operations for a vertebra whose slices are thicker than
+# the sample's. ``out_v`` is the output viewed with its axes in source order (a transposed view).
+
+
+@numba.njit(inline="always", **_BLEND)
+def _plane(flat, st0, st1, a, ib, fb, ic, fc, q):
+    """q[v, w]: the blend along source axes 2 then 1 of source plane ``a`` at the output's (v, w) stencils."""
+    base = a * st0
+    for v in range(q.shape[0]):
+        row = base + ib[v] * st1
+        wb = fb[v]
+        for w in range(q.shape[1]):
+            p = row + ic[w]
+            wc = fc[w]
+            v0 = np.float64(flat[p])
+            v1 = np.float64(flat[p + 1])
+            v2 = np.float64(flat[p + st1])
+            v3 = np.float64(flat[p + st1 + 1])
+            c0 = v0 + (v1 - v0) * wc
+            c1 = v2 + (v3 - v2) * wc
+            q[v, w] = c0 + (c1 - c0) * wb
+
+
+@numba.njit(inline="always", **_BLEND)
+def _planes_for(flat, st0, st1, a, ib, fb, ic, fc, q0, q1, tags):
+    """Make sure source planes a and a + 1 are held (tags[n]: the plane buffer n holds); return (lower, upper)."""
+    for want, other in ((a, a + 1), (a + 1, a)):
+        if tags[0] != want and tags[1] != want:
+            n = 1 if tags[0] == other else 0
+            _plane(flat, st0, st1, want, ib, fb, ic, fc, q0 if n == 0 else q1)
+            tags[n] = want
+    return (q0, q1) if tags[0] == a else (q1, q0)
+
+
+@numba.njit(**_BLEND)
+def plane_interp(flat, st0, st1, ia, fa, ib, fb, ic, fc, out_v):
+    n0, n1, n2 = out_v.shape
+    q0 = np.empty((n1, n2))
+    q1 = np.empty((n1, n2))
+    tags = np.full(2, -1, np.int64)
+    for u in range(n0):
+        lower, upper = _planes_for(flat, st0, st1, ia[u], ib, fb, ic, fc, q0, q1, tags)
+        wa = fa[u]
+        for v in range(n1):
+            for w in range(n2):
+                out_v[u, v, w] = np.float32(lower[v, w] + (upper[v, w] - lower[v, w]) * wa)
+
+
+@numba.njit(**_BLEND)
+def plane_interp_wq(flat, st0, st1, ia, fa, ib, fb, ic, fc, lo, scale, out_v):
+    n0, n1, n2 = out_v.shape
+    q0 = np.empty((n1, n2))
+    q1 = np.empty((n1, n2))
+    tags = np.full(2, -1, np.int64)
+    h = np.empty(n2, np.float32)
+    r = np.empty(n2, np.uint16)
+    nan = 0
+    for u in range(n0):
+        lower, upper = _planes_for(flat, st0, st1, ia[u], ib, fb, ic, fc, q0, q1, tags)
+        wa = fa[u]
+        for v in range(n1):
+            for w in range(n2):
+                h[w] = np.float32(lower[v, w] + (upper[v, w] - lower[v, w]) * wa)
+            nan += _quantize_row(h, lo, scale, r)
+            for w in range(n2):
+                out_v[u, v, w] = r[w]
+    return nan

@@ -28,13 +28,31 @@ from typing import Sequence
 
 import numpy as np
 
+from alcpp_data.geometry import signed_permutation
+
 __all__ = ["check_stencils", "trilinear", "trilinear_window_quantize", "window_quantize", "warm_up"]
 
 def _compile():
     """The compiled loops (:mod:`alcpp_data.samples._kernels`), imported on first use."""
     from alcpp_data.samples import _kernels
 
-    return _kernels.interp, _kernels.interp_wq, _kernels.wq
+    return _kernels
+
+
+def _aligned_tables(lin: np.ndarray, off: np.ndarray, shape_out: tuple[int, int, int]):
+    """For a map whose output axes each run along one source axis: the view order of the output (its axes
+    in source order) and, per source axis, each output index's stencil index and fraction; else None."""
+    sp = signed_permutation(lin)
+    if sp is None:
+        return None
+    perm = sp[0]  # perm[k]: the source axis output axis k runs along
+    order = tuple(int(np.flatnonzero(perm == s)[0]) for s in range(3))  # the output axis of each source axis
+    tables = []
+    for s, k in enumerate(order):
+        x = off[s] + lin[s, k] * np.arange(shape_out[k], dtype=np.float64)
+        idx = x.astype(np.int64)  # x >= 0 (check_stencils): truncation is floor
+        tables += [idx, x - idx]
+    return order, tables
 
 
 def _window_constants(window_hu: tuple[float, float]) -> tuple[np.float32, np.float32]:
@@ -102,7 +120,12 @@ def trilinear(block: np.ndarray, lin: np.ndarray, off: np.ndarray, shape_out: Se
     """
     flat, st0, st1, lin, off = _prepared(block, lin, off, shape_out)
     out = _output(out, shape_out, np.float32)
-    _compile()[0](flat, st0, st1, lin, off, out)
+    k = _compile()
+    aligned = _aligned_tables(lin, off, out.shape)
+    if aligned is None:
+        k.interp(flat, st0, st1, lin, off, out)
+    else:
+        k.plane_interp(flat, st0, st1, *aligned[1], out.transpose(aligned[0]))
     return out
 
 
@@ -117,7 +140,12 @@ def trilinear_window_quantize(block: np.ndarray, lin: np.ndarray, off: np.ndarra
     flat, st0, st1, lin, off = _prepared(block, lin, off, shape_out)
     out = _output(out, shape_out, np.uint16)
     lo, scale = _window_constants(window_hu)
-    nonfinite = _compile()[1](flat, st0, st1, lin, off, lo, scale, out)
+    k = _compile()
+    aligned = _aligned_tables(lin, off, out.shape)
+    if aligned is None:
+        nonfinite = k.interp_wq(flat, st0, st1, lin, off, lo, scale, out)
+    else:
+        nonfinite = k.plane_interp_wq(flat, st0, st1, *aligned[1], lo, scale, out.transpose(aligned[0]))
     return out, int(nonfinite)
 
 
@@ -127,7 +155,7 @@ def window_quantize(image_hu: np.ndarray, window_hu: tuple[float, float], *, out
     image_hu = np.ascontiguousarray(image_hu, dtype=np.float32)
     out = _output(out, image_hu.shape, np.uint16)
     lo, scale = _window_constants(window_hu)
-    nonfinite = _compile()[2](image_hu, lo, scale, out)
+    nonfinite = _compile().wq(image_hu, lo, scale, out)
     return out, int(nonfinite)
 
 
@@ -135,7 +163,7 @@ def warm_up() -> None:
     """Compile the loops now (or load them from numba's cache): once in a parent process before it forks
     workers, instead of once in every worker (about 2.5 s of compiling on a fresh install, 0.4 s to load)."""
     block = np.zeros((2, 2, 2), np.float32)
-    lin, off = np.zeros((3, 3)), np.zeros(3)
-    trilinear(block, lin, off, (1, 1, 1))
-    trilinear_window_quantize(block, lin, off, (1, 1, 1), (0.0, 1.0))
+    for lin in (np.eye(3) * 0.5, np.array([[0.5, 0.1, 0.0], [0.0, 0.5, 0.0], [0.0, 0.0, 0.5]])):  # both loops
+        trilinear(block, lin, np.zeros(3), (1, 1, 1))
+        trilinear_window_quantize(block, lin, np.zeros(3), (1, 1, 1), (0.0, 1.0))
     window_quantize(block, (0.0, 1.0))

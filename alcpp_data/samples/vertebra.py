@@ -1,8 +1,9 @@
 """One vertebra -> one training sample: box, one trilinear resampling, window, landmark indices.
 
 This is the only place a vertebra becomes an array; ``build`` and ``predict``
-both call :func:`make_sample`, so a model sees at inference exactly the
-crops it was trained on.
+both call :func:`plan_sample` then :func:`render_quantized` (``predict`` decodes
+the uint16 image as the dataset reader does), so a model sees at inference
+exactly, bit for bit, the crops it was trained on.
 
 The steps, each a small function:
 
@@ -335,11 +336,21 @@ def _resample_separable(block: np.ndarray, perm_diag, off_block: np.ndarray, sha
     return np.ascontiguousarray(x, dtype=np.float32)
 
 
-def window(hu: np.ndarray, lo: float = WINDOW_HU[0], hi: float = WINDOW_HU[1]) -> np.ndarray:
-    """Eq. 2: clip HU to [lo, hi] and scale linearly to [0, 1]; float32."""
+def window(hu: np.ndarray, lo: float = WINDOW_HU[0], hi: float = WINDOW_HU[1], *, in_place: bool = False
+           ) -> np.ndarray:
+    """Eq. 2: clip HU to [lo, hi] and scale linearly to [0, 1]; float32.
+
+    ``in_place``: overwrite ``hu`` (a float32 array the caller owns) instead of making a new array; the
+    same float32 operations either way (a fresh 72x128x128 array costs about as much as the window itself).
+    """
     if not hi > lo:
         raise ValueError(f"window needs hi > lo, got [{lo}, {hi}]")
-    out = np.subtract(hu, np.float32(lo), dtype=np.float32)  # one new array, then in place
+    if in_place:
+        if hu.dtype != np.float32:
+            raise ValueError(f"window in place needs float32, got {hu.dtype}")
+        out = np.subtract(hu, np.float32(lo), out=hu)
+    else:
+        out = np.subtract(hu, np.float32(lo), dtype=np.float32)  # one new array, then in place
     out *= np.float32(1.0 / (hi - lo))
     return np.clip(out, 0.0, 1.0, out=out)
 
@@ -389,8 +400,8 @@ def render_sample(ct: np.ndarray, affine_ras: np.ndarray, plan: SamplePlan, *,
     the scan) and resamples it with ``window(AIR_HU)`` = 0 outside.
     """
     if window_order == "after":
-        hu = resample(ct, affine_ras, plan.affine_ras, plan.shape)
-        return Sample(image=window(hu, *window_hu), affine_ras=plan.affine_ras, box=plan.box)
+        hu = resample(ct, affine_ras, plan.affine_ras, plan.shape)  # a new float32 array: windowed in place
+        return Sample(image=window(hu, *window_hu, in_place=True), affine_ras=plan.affine_ras, box=plan.box)
     if window_order != "before":
         raise ValueError(f"window_order must be one of {WINDOW_ORDERS}, got {window_order!r}")
     lo, hi = source_bounds(affine_ras, plan.affine_ras, plan.shape)

@@ -28,9 +28,8 @@ from alcpp_data.anatomy.landmarks import landmark_table
 from alcpp_data.anatomy.vertebrae import VERSE_NAMES, name_of, sort_key
 from alcpp_data.build.config import BuildConfig
 from alcpp_data.geometry import box_touches_border
-from alcpp_data.io.image import ImageReadError
 from alcpp_data.io.markups import MarkupsError, read_points
-from alcpp_data.io.scan import Scan, ScanError, foreign_labels_note, read_mask
+from alcpp_data.io.scan import Scan, ScanError, foreign_labels_note, read_scan_header
 from alcpp_data.io.verse import ScanRecord
 from alcpp_data.labels.sop import Sop
 from alcpp_data.proposals.tree import has_landmarks, landmark_target, proposal_path
@@ -142,30 +141,14 @@ def _add_checks(row: ScanStatus, rec: ScanRecord, cfg: BuildConfig, sop: Sop, sc
 
 
 def _read_headers(rec: ScanRecord, cfg: BuildConfig) -> Scan | ScanError | None:
-    """The scan as :func:`alcpp_data.io.scan.read_scan` gives it, the CT's header standing in for the CT.
-
-    The same refusals in the same order (header shapes, the CT, the mask, grids that differ), each as
-    the :class:`ScanError` naming its file; None when the scan has no mask.
-    """
-    from alcpp_data.io.nifti import read_grid  # the grid read_image would give, from the header alone
-    from alcpp_data.io.scan import _onto_ct_grid, _shapes_agree
-
+    """The scan as :func:`alcpp_data.io.scan.read_scan_header` gives it (the ScanError naming the file it
+    refuses), or None when the scan has no mask."""
     if rec.mask is None:
         return None
     try:
-        _shapes_agree(rec.ct, rec.mask)
-        try:
-            grid = read_grid(rec.ct)
-        except ImageReadError as exc:
-            raise ScanError(rec.ct, str(exc).split(": ", 1)[-1]) from None
-        try:
-            mask, mask_aff, slices, mask_notes = read_mask(rec.mask, cfg.label_map)
-        except ImageReadError as exc:
-            raise ScanError(rec.mask, str(exc).split(": ", 1)[-1]) from None
-        mask, slices = _onto_ct_grid(grid, rec.ct, mask, mask_aff, rec.mask, slices)  # type: ignore[arg-type]
+        return read_scan_header(rec.ct, rec.mask, cfg.label_map)
     except ScanError as exc:
         return exc
-    return Scan(ct=grid, mask=mask, slices=slices, notes=tuple(grid.notes) + tuple(mask_notes))  # type: ignore[arg-type]
 
 
 # ----------------------------------------------------------------------------- what build takes
