@@ -643,13 +643,16 @@ def _oblique_per_vertebra(scan_oblique, scan_aligned, reps: int) -> list[dict]:
 
     ct_a, pl_a = plans(scan_aligned)
 
-    def aligned():
-        for p in pl_a:
-            V.resample(ct_a.array, ct_a.affine_ras, p.affine_ras, p.shape)
+    def aligned(method):
+        def run():
+            for p in pl_a:
+                V.resample(ct_a.array, ct_a.affine_ras, p.affine_ras, p.shape, method=method)
+        return run
 
     fused()  # compiled (or loaded from numba's cache) before timing
     t = timeset({"now": resample("general"), "sitk": resample("sitk"), "scipy": scipy_path, "fused": fused,
-                 "sitk_wq": sitk_then_window_quantize, "aligned": aligned}, reps)
+                 "sitk_wq": sitk_then_window_quantize, "aligned": aligned("auto"),
+                 "aligned_numpy": aligned("separable")}, reps)
     now, sitk = resample("general")(), resample("sitk")()
     diff_sitk = max(float(np.abs(a - b).max()) for a, b in zip(now, sitk))
     diff_scipy = max(float(np.abs(a - b).max()) for a, b in zip(now, scipy_path()))
@@ -658,7 +661,8 @@ def _oblique_per_vertebra(scan_oblique, scan_aligned, reps: int) -> list[dict]:
     return [row(f"oblique resampling per vertebra (72x128x128, {k} vertebrae)", scaled(t["now"], k),
                 scaled(t["sitk"], k), "SimpleITK ResampleImageFilter (before)", max_abs_diff_hu_vs_sitk=diff_sitk,
                 max_abs_diff_hu_vs_scipy=diff_scipy, ms_per_vertebra_scipy_affine_transform=1e3 * t["scipy"]["median_s"] / k,
-                ms_per_vertebra_axis_aligned_separable=1e3 * t["aligned"]["median_s"] / len(pl_a),
+                ms_per_vertebra_axis_aligned_plane_loop=1e3 * t["aligned"]["median_s"] / len(pl_a),
+                ms_per_vertebra_axis_aligned_numpy_separable=1e3 * t["aligned_numpy"]["median_s"] / len(pl_a),
                 ratio_oblique_over_axis_aligned=(t["now"]["median_s"] / k) / (t["aligned"]["median_s"] / len(pl_a))),
             row(f"oblique vertebra resampled + windowed + quantised ({k} vertebrae)", scaled(t["fused"], k),
                 scaled(t["sitk_wq"], k), "SimpleITK, then window + quantize", max_diff_quantised_counts=counts)]
