@@ -32,7 +32,17 @@ def _versions() -> dict:
         "scipy": scipy.__version__,
         "nibabel": nibabel.__version__,
         "pyarrow": pyarrow.__version__,
+        "numba": _dist_version("numba"),  # compiles the resampling loops that write every sample
     }
+
+
+def _dist_version(name: str) -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version(name)
+    except PackageNotFoundError:
+        return "not installed"
 
 
 def collect(records: list[dict], cfg: BuildConfig) -> tuple[list, list, list, dict, list]:
