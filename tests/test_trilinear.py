@@ -173,3 +173,27 @@ def test_render_quantized_blends_towards_air_outside_the_scan():
     assert (q == 0).any()
     assert np.array_equal(q, quantize(render_sample(ct, aff, plan).image))
     assert np.float32(window(np.float32([AIR_HU]))[0]) == 0
+
+
+def test_the_loops_work_where_no_cache_folder_can_be_written(tmp_path):
+    """A read-only install with no writable home: numba finds no cache folder; the loops still run."""
+    import subprocess
+    import sys
+
+    script = (
+        "import numba.core.caching as c\n"
+        "for k in (c.InTreeCacheLocator, c.UserWideCacheLocator, c.IPythonCacheLocator, c.ZipCacheLocator):\n"
+        "    k.from_function = classmethod(lambda cls, f, p: None)\n"
+        "import numba\n"
+        "assert not numba.config.CACHE_DIR\n"
+        "import numpy as np\n"
+        "from alcpp_data.samples.trilinear import trilinear\n"
+        "out = trilinear(np.arange(27, dtype=np.float32).reshape(3, 3, 3), np.eye(3) * 0.5, np.full(3, 0.5), (2, 2, 2))\n"
+        "print(numba.config.CACHE_DIR, float(out[1, 1, 1]))\n"
+    )
+    res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300,
+                         env={"PATH": "/usr/bin:/bin", "NUMBA_CACHE_DIR": "", "HOME": str(tmp_path)})
+    assert res.returncode == 0, res.stderr[-2000:]
+    cache_dir, value = res.stdout.split()
+    assert "alcpp-numba-" in cache_dir
+    assert float(value) == 13.0  # block index (1, 1, 1) of arange(27): 9 + 3 + 1

@@ -33,9 +33,23 @@ from alcpp_data.geometry import signed_permutation
 __all__ = ["check_stencils", "trilinear", "trilinear_window_quantize", "window_quantize", "warm_up"]
 
 def _compile():
-    """The compiled loops (:mod:`alcpp_data.samples._kernels`), imported on first use."""
-    from alcpp_data.samples import _kernels
+    """The compiled loops (:mod:`alcpp_data.samples._kernels`), imported on first use.
 
+    numba caches them beside the module (``__pycache__``) or in the user's cache folder; where neither can
+    be written (a read-only install, no home folder) it refuses to define them, and they are then cached in
+    a temporary folder for this process instead (compiled once per process, about 3 s).
+    """
+    try:
+        from alcpp_data.samples import _kernels
+    except RuntimeError as exc:
+        if "no locator available" not in str(exc):
+            raise
+        import tempfile
+
+        import numba
+
+        numba.config.CACHE_DIR = tempfile.mkdtemp(prefix="alcpp-numba-")
+        from alcpp_data.samples import _kernels
     return _kernels
 
 
