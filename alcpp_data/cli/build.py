@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 from collections import Counter
 
-from alcpp_data.cli.common import UsageError
+from alcpp_data.cli.common import UsageError, add_label_map
 
 
 def _fractions(value: str) -> tuple[float, float, float]:
@@ -63,8 +63,7 @@ def register(sub) -> None:
                    help="after: window the resampled sample (default); before: window the source CT, then resample")
     p.add_argument("--split", default="0.6,0.2,0.2", help="train,val,test fractions by subject (default 0.6,0.2,0.2)")
     p.add_argument("--seed", type=int, default=0, help="split seed (default 0)")
-    p.add_argument("--label-map", choices=["verse", "totalsegmentator"], default="verse",
-                   help="numbering of the vertebra masks (default verse)")
+    add_label_map(p, "numbering of the vertebra masks")
     p.add_argument("--allow-unlabelled", action="store_true", help="keep vertebrae without landmarks (has_landmarks=False)")
     p.add_argument("--keep-partial", action="store_true", help="keep vertebrae whose mask touches the scan border")
     p.add_argument("--sop-warnings-fail", action="store_true", help="leave out vertebrae with label-check warnings too")

@@ -15,7 +15,7 @@ import sys
 import textwrap
 from pathlib import Path
 
-from alcpp_data.cli.common import UsageError, emit_json, output_closed
+from alcpp_data.cli.common import UsageError, add_label_map, emit_json, output_closed
 
 WIDTH = 100
 _IMAGE_SUFFIXES = (".nii", ".nii.gz", ".nrrd", ".mha", ".dcm")
@@ -33,8 +33,7 @@ def register(sub) -> None:
     p.add_argument("paths", nargs="+", metavar="PATH", help="landmark file, VerSe tree folder or scan-table CSV")
     p.add_argument("--ct", default=None, help="the CT the landmarks were placed on (single landmark file only)")
     p.add_argument("--mask", default=None, help="its vertebra mask (single landmark file only)")
-    p.add_argument("--label-map", choices=["verse", "totalsegmentator"], default="verse",
-                   help="numbering of the mask's labels (default verse)")
+    add_label_map(p, "numbering of the mask's labels")
     p.add_argument("--json", default=None, metavar="FILE|-", help="write the findings as JSON (- = stdout, no table)")
     p.add_argument("--png", default=None, metavar="DIR", help="write a QC picture for each finding with a location")
     p.add_argument("--sop", default=None, metavar="TOML", help="rules file (default: the repository's sop/landmarks.toml)")

@@ -84,3 +84,11 @@ def parse_vertebra_list(value: str | None) -> list[str] | None:
             raise UsageError(f"{item!r} is not a vertebra name (C1-C7, T1-T13, L1-L6)")
         out.append(name)
     return out
+
+
+def add_label_map(parser, help: str) -> None:
+    """The ``--label-map`` option every command that reads vertebra masks takes: the numberings of
+    :data:`alcpp_data.anatomy.vertebrae.LABEL_MAPS`, VerSe's by default. ``help`` says what it numbers."""
+    from alcpp_data.anatomy.vertebrae import LABEL_MAPS
+
+    parser.add_argument("--label-map", choices=list(LABEL_MAPS), default="verse", help=f"{help} (default verse)")

@@ -10,7 +10,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from alcpp_data.cli.common import UsageError, parse_vertebra_list
+from alcpp_data.cli.common import UsageError, add_label_map, parse_vertebra_list
 
 
 def register(sub) -> None:
@@ -32,8 +32,7 @@ def register(sub) -> None:
                    "--mask a source tree or scan table as 'build' reads it")
     p.add_argument("--mask", default=None, help="vertebra mask NIfTI on the CT's grid (one-scan mode)")
     p.add_argument("--vertebrae", default=None, help="comma-separated names, e.g. L1,L2 (default: every vertebra in the mask)")
-    p.add_argument("--label-map", choices=["verse", "totalsegmentator"], default="verse",
-                   help="numbering of the mask (default verse)")
+    add_label_map(p, "numbering of the mask")
     p.add_argument("--out", default=None, metavar="PRED.mrk.json",
                    help="one-scan mode: markups file to write; PRED.json goes beside it")
     p.add_argument("--replace-proposals", "--redo", dest="replace_proposals", action="store_true",

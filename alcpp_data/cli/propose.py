@@ -18,7 +18,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from alcpp_data.cli.common import UsageError, parse_vertebra_list
+from alcpp_data.cli.common import UsageError, add_label_map, parse_vertebra_list
 
 
 def register(sub) -> None:
@@ -40,8 +40,7 @@ def register(sub) -> None:
                    help="VerSe/TPTBox subregion mask on the mask's grid (MASK only; in a tree a *_seg-subreg_msk / "
                         "*_seg-spine_msk file beside a *_seg-vert_msk mask is used)")
     p.add_argument("--vertebrae", default=None, help="comma-separated names, e.g. L1,L3 (default: every vertebra)")
-    p.add_argument("--label-map", choices=["verse", "totalsegmentator"], default="verse",
-                   help="numbering of the mask's labels (default verse)")
+    add_label_map(p, "numbering of the mask's labels")
     p.add_argument("--out", default=None, metavar="FILE.mrk.json", help="proposal file to write (MASK only)")
     p.add_argument("--force", action="store_true",
                    help="replace an existing --out file (never one named like a landmark file, *_landmarks.mrk.json)")

@@ -11,7 +11,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from alcpp_data.cli.common import UsageError
+from alcpp_data.cli.common import UsageError, add_label_map
 
 
 def register(sub) -> None:
@@ -29,8 +29,7 @@ def register(sub) -> None:
     p.add_argument("path", metavar="PATH", help="data set folder (OUT of build), source tree or scan-table CSV")
     p.add_argument("--out", required=True, metavar="DIR", help="folder to write index.html and its pictures into")
     p.add_argument("--open", action="store_true", help="open the page in the default browser when written")
-    p.add_argument("--label-map", choices=["verse", "totalsegmentator"], default="verse",
-                   help="numbering of a tree's mask labels (default verse)")
+    add_label_map(p, "numbering of a tree's mask labels")
     p.add_argument("--jobs", type=int, default=1, help="worker processes for a tree's checks (default 1)")
     p.add_argument("--sop", default=None, metavar="TOML", help="rules file (default: the repository's sop/landmarks.toml)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

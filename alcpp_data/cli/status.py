@@ -12,7 +12,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from alcpp_data.cli.common import UsageError, emit_json, output_closed
+from alcpp_data.cli.common import UsageError, add_label_map, emit_json, output_closed
 
 
 def register(sub) -> None:
@@ -29,8 +29,7 @@ def register(sub) -> None:
     p.add_argument("tree", metavar="TREE", help="VerSe tree, flat folder or scan-table CSV")
     p.add_argument("--json", default=None, metavar="FILE|-", help="write the worklist as JSON (- = stdout; the table goes to stderr)")
     p.add_argument("--jobs", type=int, default=1, help="worker processes (default 1)")
-    p.add_argument("--label-map", choices=["verse", "totalsegmentator"], default="verse",
-                   help="numbering of the masks (default verse)")
+    add_label_map(p, "numbering of the masks")
     p.add_argument("--keep-partial", action="store_true", help="answer for 'build --keep-partial'")
     p.add_argument("--allow-unlabelled", action="store_true", help="answer for 'build --allow-unlabelled'")
     p.add_argument("--sop-warnings-fail", action="store_true", help="answer for 'build --sop-warnings-fail'")
