@@ -48,6 +48,7 @@ __all__ = [
     "box_of_index_points",
     "grid_affine",
     "grid_box",
+    "corner_centres",
     "index_map",
     "signed_permutation",
     "reorientation_matrix",
@@ -246,6 +247,17 @@ def grid_box(affine_ras: np.ndarray, shape: Sequence[int]) -> tuple[np.ndarray, 
     return world.min(axis=0), world.max(axis=0)
 
 
+def corner_centres(shape: Sequence[int]) -> np.ndarray:
+    """The centres of a grid's corner voxels as continuous indices, (2**d, d) float64 for a d-D ``shape``.
+
+    An affine map's extremes over the grid's voxel centres are attained at these points.
+
+    >>> corner_centres((2, 3)).tolist()
+    [[0.0, 0.0], [0.0, 2.0], [1.0, 0.0], [1.0, 2.0]]
+    """
+    return np.array(list(product(*[(0.0, int(s) - 1.0) for s in shape])), dtype=np.float64)
+
+
 def index_map(affine_src_ras: np.ndarray, affine_out_ras: np.ndarray) -> np.ndarray:
     """4x4 map from output indices to source indices: ``inv(A_src) @ A_out``."""
     return np.linalg.inv(_as_affine(affine_src_ras, "affine_src_ras")) @ _as_affine(affine_out_ras, "affine_out_ras")
@@ -316,7 +328,7 @@ def grids_match(
     sa, sb = tuple(int(s) for s in shape_a[:3]), tuple(int(s) for s in shape_b[:3])
     if sa != sb:
         return f"shapes differ: {sa} vs {sb}"
-    corners = np.array(list(product(*[(0.0, s - 1.0) for s in sa])))
+    corners = corner_centres(sa)
     wa = index_to_world(corners, affine_a)
     wb = index_to_world(corners, affine_b)
     dist = float(np.linalg.norm(wa - wb, axis=1).max())
@@ -368,7 +380,7 @@ def reorder_onto_grid(
         sign = 1.0 if d > 0 else -1.0
         exact[p, k] = sign
         exact[p, 3] = 0.0 if sign > 0 else array.shape[p] - 1
-    corners = np.array([[*c, 1.0] for c in product(*[(0.0, n - 1.0) for n in target_shape])])
+    corners = np.c_[corner_centres(target_shape), np.ones(8)]  # target_shape: 3 ints (above)
     dev = np.abs(corners @ m.T - corners @ exact.T)[:, :3].max()
     if dev > tol_voxel:
         return None

@@ -29,12 +29,12 @@ from __future__ import annotations
 import math
 import os
 from dataclasses import dataclass
-from itertools import product
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 
+from alcpp_data.geometry import corner_centres
 from alcpp_data.io.image import Image, ImageReadError
 
 __all__ = [
@@ -569,7 +569,8 @@ def read_dicom_series(path: str | os.PathLike, series_uid: str | None = None) ->
     # SimpleITK's own geometry must agree with the one validated from every slice header.
     itk_affine = sitk_geometry_to_affine_ras(img.GetOrigin(), img.GetSpacing(), img.GetDirection(), ARRAY_AXIS_ORDER)
     shape = tuple(int(v) for v in img.GetSize())
-    corners = np.array([[*c, 1.0] for c in product(*[(0.0, n - 1.0) for n in shape])])
+    corners = corner_centres(shape)
+    corners = np.c_[corners, np.ones(len(corners))]
     dev = float(np.abs(corners @ itk_affine.T - corners @ grid.affine_ras.T).max()) if shape == grid.shape else math.inf
     if dev > 0.1 * float(np.linalg.norm(grid.affine_ras[:3, :3], axis=0).min()):
         raise ImageReadError(f"{path}: SimpleITK's geometry disagrees with the slice headers ({dev:.3g} mm); not read")

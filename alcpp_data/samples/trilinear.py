@@ -23,12 +23,11 @@ a fused sample equals ``quantize(window(resample(...)))`` bit for bit (tested).
 
 from __future__ import annotations
 
-from itertools import product
 from typing import Sequence
 
 import numpy as np
 
-from alcpp_data.geometry import signed_permutation
+from alcpp_data.geometry import corner_centres, signed_permutation
 
 __all__ = ["check_stencils", "trilinear", "trilinear_window_quantize", "window_quantize", "warm_up"]
 
@@ -88,8 +87,7 @@ def check_stencils(block_shape: Sequence[int], lin: np.ndarray, off: np.ndarray,
     shape_out = tuple(int(s) for s in shape_out)
     if len(shape_out) != 3 or min(shape_out) < 1:
         raise ValueError(f"output shape must be three positive sizes, got {shape_out}")
-    corners = np.array(list(product(*[(0.0, s - 1.0) for s in shape_out])))
-    pts = corners @ np.asarray(lin, dtype=np.float64).T + np.asarray(off, dtype=np.float64)
+    pts = corner_centres(shape_out) @ np.asarray(lin, dtype=np.float64).T + np.asarray(off, dtype=np.float64)
     if not np.all(np.isfinite(pts)):
         raise ValueError("the index map is not finite")
     if pts.min() < 0 or np.any(np.floor(pts.max(axis=0)) + 1 >= np.asarray(block_shape)):

@@ -36,13 +36,13 @@ The steps, each a small function:
 from __future__ import annotations
 
 from dataclasses import dataclass
-from itertools import product
 from typing import Sequence
 
 import numpy as np
 
 from alcpp_data.geometry import (
     box_touches_border,
+    corner_centres,
     grid_affine,
     index_map,
     index_to_world,
@@ -192,8 +192,7 @@ def source_bounds(affine_src_ras: np.ndarray, affine_out_ras: np.ndarray, shape_
         padding on each side keeps every interpolation stencil inside it.
     """
     m = index_map(affine_src_ras, affine_out_ras)
-    corners = np.array(list(product(*[(0.0, s - 1.0) for s in shape_out])))
-    src_corners = corners @ m[:3, :3].T + m[:3, 3]
+    src_corners = corner_centres(shape_out) @ m[:3, :3].T + m[:3, 3]
     lo = np.floor(src_corners.min(axis=0)).astype(np.int64) - 1
     hi = np.floor(src_corners.max(axis=0)).astype(np.int64) + 3
     return lo, hi
