@@ -158,12 +158,23 @@ def test_each_damaged_scan_is_named_with_its_reason(corpus, subject, needle):
 
 
 def test_partial_damage_keeps_the_rest_of_the_scan(corpus):
-    _, out, _ = corpus
+    root, out, _ = corpus
     index = read_index(out)
     text = reasons(out)
     # NaN HU inside L1's box: L1 skipped with a reason; L2 (holding the 30000 HU voxel) built and windowed.
     assert set(index.loc[index["scan_id"] == "sub-nanhu", "vertebra"]) == {"L2"}
     assert "sub-nanhu" in text and "NaN" in text
+    # L1's row was written and then dropped: the shard holds L2's sample alone, as rendered on its own.
+    from alcpp_data.io.scan import read_scan
+    from alcpp_data.samples.vertebra import plan_sample, render_quantized
+
+    row = index[index["scan_id"] == "sub-nanhu"].iloc[0]
+    shard = np.load(out / row["shard"])
+    scan = read_scan(root / row["source_ct"], root / row["source_mask"], "verse")
+    plan = plan_sample(scan.mask, scan.ct.affine_ras, int(row["vertebra_label"]), margin_mm=BuildConfig().margin_mm,
+                       slices=scan.slices[int(row["vertebra_label"])])
+    assert shard.shape[0] == 1 and row["shard_row"] == 0
+    assert np.array_equal(shard[0], render_quantized(scan.ct.array, scan.ct.affine_ras, plan)[0])
     # Foreign labels are ignored with a note, the VerSe one is built.
     assert set(index.loc[index["scan_id"] == "sub-labels", "vertebra"]) == {"L1"}
     assert "labels 99 are not VerSe" in text

@@ -86,21 +86,16 @@ def test_row_writer_writes_what_write_npy_atomic_writes(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["rows.npy", "whole.npy"]
 
 
-def test_row_writer_rows_dropped_after_writing_and_abort(tmp_path):
-    from alcpp_data.shards.format import RowWriter, write_npy_atomic
+def test_row_writer_abort_leaves_nothing(tmp_path):
+    from alcpp_data.shards.format import RowWriter
 
     array = np.arange(4 * 3 * 2, dtype=np.uint16).reshape(4, 3, 2)
-    w = RowWriter(tmp_path / "s.npy", array)
-    for i in range(4):
-        w.put(i)
-    kept = array[[0, 2, 3]]
-    digest = w.commit(kept)
-    assert digest == write_npy_atomic(tmp_path / "ref.npy", kept)
-    assert np.array_equal(np.load(tmp_path / "s.npy"), kept)
+    (tmp_path / "t.npy").write_bytes(b"an earlier shard")
     w2 = RowWriter(tmp_path / "t.npy", array)
     w2.put(0)
     w2.abort()
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["ref.npy", "s.npy"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["t.npy"]
+    assert (tmp_path / "t.npy").read_bytes() == b"an earlier shard"  # the real name is never touched
 
 
 def test_row_writer_a_failed_write_surfaces_at_commit_and_leaves_nothing(tmp_path, monkeypatch):

@@ -342,7 +342,11 @@ def _write_shards(rec: ScanRecord, cfg: BuildConfig, out_root: Path, shard: np.n
     try:
         if isinstance(writer, OSError):
             raise writer
-        digest, size = writer.commit(shard if shard is not writer.array else None)
+        if shard is writer.array:
+            digest, size = writer.commit()
+        else:  # rows were dropped after they were written: the rows kept, written whole
+            writer.abort()
+            digest, size = write_npy_atomic(out_root / shard_rel, shard)
         record["files"][shard_rel] = {"sha256": digest, "bytes": size}
         if heat:
             digest, size = write_npy_atomic(out_root / heat_rel, np.stack(heat))

@@ -219,11 +219,12 @@ class RowWriter:
         self._error: OSError | None = None
         self._dirty = threading.Event()
         self._closing = False
+        self._syncer: threading.Thread | None = None
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._tmp = temp_path(self.path)
         self._fd = os.open(self._tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | getattr(os, "O_CLOEXEC", 0), 0o666)
         try:
-            os.pwrite(self._fd, self._header, 0)
+            _pwrite_all(self._fd, self._header, 0)
         except OSError:
             self.abort()
             raise
@@ -247,44 +248,31 @@ class RowWriter:
         if self._error is not None:
             return
         try:
-            row = memoryview(self.array[i].reshape(-1)).cast("B")
-            offset = len(self._header) + i * self._row_bytes
-            while row:  # pwrite may write less than asked
-                n = os.pwrite(self._fd, row, offset)
-                row, offset = row[n:], offset + n
+            _pwrite_all(self._fd, memoryview(self.array[i].reshape(-1)).cast("B"), len(self._header) + i * self._row_bytes)
         except OSError as exc:
             self._error = self._error or exc
             return
         self._dirty.set()
 
     def _stop_syncer(self) -> None:
-        self._closing = True
-        self._dirty.set()
-        self._syncer.join()
+        if self._syncer is not None and self._syncer.is_alive():
+            self._closing = True
+            self._dirty.set()
+            self._syncer.join()
 
-    def commit(self, array: np.ndarray | None = None) -> tuple[str, int]:
-        """Finish the file and rename it into place. Returns (sha256 of the file, bytes).
+    def commit(self) -> tuple[str, int]:
+        """Finish the file (every row :meth:`put`) and rename it into place. Returns (sha256 of the file, bytes).
 
-        ``array``: the array to store instead, when rows were dropped after they were written (the file is
-        then rewritten whole). Every row must have been :meth:`put` otherwise.
+        To store fewer rows than were written, :meth:`abort` and write the rows kept with
+        :func:`write_npy_atomic`.
         """
         try:
             self._stop_syncer()
             if self._error is not None:
                 raise self._error
-            final = self.array if array is None else np.require(array, requirements="C")
-            if final is not self.array:
-                os.ftruncate(self._fd, 0)
-                self._header = npy_header(final)
-                body = memoryview(final.reshape(-1)).cast("B")
-                os.pwrite(self._fd, self._header, 0)
-                off = len(self._header)
-                while body:
-                    n = os.pwrite(self._fd, body, off)
-                    body, off = body[n:], off + n
-            body = memoryview(final.reshape(-1)).cast("B")
+            body = memoryview(self.array.reshape(-1)).cast("B")
             size = len(self._header) + body.nbytes
-            os.ftruncate(self._fd, size)
+            os.ftruncate(self._fd, size)  # the full size even if a row was never put (zeros there)
             h = hashlib.sha256(self._header)
             with ThreadPoolExecutor(max_workers=1, thread_name_prefix="alcpp-sha256") as pool:
                 hashed = pool.submit(h.update, body)  # from memory, while the last rows reach the disk
@@ -300,12 +288,19 @@ class RowWriter:
 
     def abort(self) -> None:
         """Remove the temporary file (the real name is never touched)."""
-        if self._syncer.is_alive() if hasattr(self, "_syncer") else False:
-            self._stop_syncer()
+        self._stop_syncer()
         if self._fd >= 0:
             os.close(self._fd)
             self._fd = -1
         self._tmp.unlink(missing_ok=True)
+
+
+def _pwrite_all(fd: int, data, offset: int) -> None:
+    """``os.pwrite`` until all of ``data`` is written (it may write less than asked)."""
+    view = memoryview(data).cast("B")
+    while view:
+        n = os.pwrite(fd, view, offset)
+        view, offset = view[n:], offset + n
 
 
 def quantize(image: np.ndarray) -> np.ndarray:
