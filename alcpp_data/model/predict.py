@@ -210,7 +210,7 @@ def _predict_chunk(model, scan, chunk: list[int], cfg: dict, shape: tuple[int, .
 
     # The image the net sees is the one training read: the stored uint16 sample (render_quantized, as build
     # writes it) decoded as ShardDataset decodes it, so training and prediction inputs agree bit for bit.
-    samples, images = [], []
+    plans, images = [], []
     for label in chunk:
         plan = plan_sample(scan.mask, scan.ct.affine_ras, label, margin_mm=float(cfg["margin_mm"]), shape=shape,
                            slices=scan.slices[label])
@@ -219,7 +219,7 @@ def _predict_chunk(model, scan, chunk: list[int], cfg: dict, shape: tuple[int, .
         if bad:
             result.problems.append(f"{result.mask}: {name_of(label)}: the CT holds NaN or infinite values in its box "
                                    f"({bad} voxels set to 0); its landmarks may be off")
-        samples.append(plan)
+        plans.append(plan)
         images.append(dequantize(q))
     x = to_input(torch.from_numpy(np.stack(images)), dev, channels_last)
     with torch.no_grad(), torch.autocast(dev.type, dtype=dtype, enabled=dtype is not None):
@@ -227,7 +227,7 @@ def _predict_chunk(model, scan, chunk: list[int], cfg: dict, shape: tuple[int, .
     ijk, peaks = decode_heatmaps_torch(out.float(), method)
     ijk = ijk.cpu().numpy().astype(np.float64)
     peaks = peaks.cpu().numpy().astype(np.float64) / target_peak
-    for k, (label, s) in enumerate(zip(chunk, samples)):
+    for k, (label, s) in enumerate(zip(chunk, plans)):
         ras = points_to_ras(ijk[k], s.affine_ras)
         result.vertebrae.append(VertebraPrediction(name_of(label), int(label), ras, ijk[k], peaks[k], s.affine_ras, s.box.partial))
         if s.box.partial:

@@ -1,11 +1,12 @@
 """Trilinear interpolation along an affine index map, compiled with numba, fused with the window and quantisation.
 
 Written by hand because no library of the field does this one job fast: an oblique vertebra (72x128x128 out)
-took 20 ms in SimpleITK's ``ResampleImageFilter`` (index grids, one thread), 67 ms in
-``scipy.ndimage.affine_transform`` and 6x SimpleITK's time in torch ``grid_sample`` on CPU; this loop takes
-about 9 ms, and the build's variant writes the windowed, quantised uint16 sample straight into its row of the
-shard (no float32 image, window, clip, round and stack passes over memory). ``bench/README.md``, case
-``oblique``, measures it against SimpleITK in the same run.
+took 18-20 ms in SimpleITK's ``ResampleImageFilter`` (index grids, one thread), 67 ms in
+``scipy.ndimage.affine_transform`` and 6x SimpleITK's time in torch ``grid_sample`` on CPU; the per-voxel loop
+here takes about 8 ms. Axis-aligned grids take a plane-by-plane loop (about 3-5 ms, against 5-7 ms for numpy's
+separable passes). The build's variants write the windowed, quantised uint16 sample straight into its row of
+the shard (no float32 image, window, clip, round and stack passes over memory). ``bench/README.md``, case
+``oblique``, measures them against SimpleITK in the same run.
 
 Spaces: ``block`` is a C-ordered source array; ``ijk_block = lin @ ijk_out + off`` maps a (continuous) output
 index to a block index, both in array axis order. The block must hold every interpolation stencil:
@@ -29,7 +30,8 @@ import numpy as np
 
 from alcpp_data.geometry import corner_centres, signed_permutation
 
-__all__ = ["check_stencils", "trilinear", "trilinear_window_quantize", "window_quantize", "warm_up"]
+__all__ = ["check_stencils", "trilinear", "trilinear_window_quantize", "window_constants", "window_quantize", "warm_up"]
+
 
 def _compile():
     """The compiled loops (:mod:`alcpp_data.samples._kernels`), imported on first use.
@@ -68,11 +70,16 @@ def _aligned_tables(lin: np.ndarray, off: np.ndarray, shape_out: tuple[int, int,
     return order, tables
 
 
-def _window_constants(window_hu: tuple[float, float]) -> tuple[np.float32, np.float32]:
+def window_constants(window_hu: tuple[float, float]) -> tuple[np.float32, np.float32]:
+    """Eq. 2's window [lo, hi] HU as the two float32 constants it is computed with: ``(hu - lo) * scale``.
+
+    :func:`alcpp_data.samples.vertebra.window` and the fused loops take them from here, so the two agree
+    bit for bit. Raises ValueError unless hi > lo.
+    """
     lo, hi = (float(v) for v in window_hu)
     if not hi > lo:
         raise ValueError(f"window needs hi > lo, got [{lo}, {hi}]")
-    return np.float32(lo), np.float32(1.0 / (hi - lo))  # the float32 constants window() uses
+    return np.float32(lo), np.float32(1.0 / (hi - lo))
 
 
 def check_stencils(block_shape: Sequence[int], lin: np.ndarray, off: np.ndarray, shape_out: Sequence[int]) -> None:
@@ -115,6 +122,19 @@ def _output(out: np.ndarray | None, shape_out, dtype) -> np.ndarray:
     return out
 
 
+def _run(loops: tuple[str, str], block, lin, off, out: np.ndarray, *extra):
+    """Run the named (per-voxel, plane-by-plane) pair of loops of :mod:`._kernels` on ``block`` into ``out``:
+    the plane loop where every output axis runs along one source axis, else the per-voxel one. ``extra``:
+    the loops' trailing arguments (the window constants). Returns what the loop returns."""
+    flat, st0, st1, lin, off = _prepared(block, lin, off, out.shape)
+    kernels = _compile()
+    aligned = _aligned_tables(lin, off, out.shape)
+    if aligned is None:
+        return getattr(kernels, loops[0])(flat, st0, st1, lin, off, *extra, out)
+    order, tables = aligned
+    return getattr(kernels, loops[1])(flat, st0, st1, *tables, *extra, out.transpose(order))
+
+
 def trilinear(block: np.ndarray, lin: np.ndarray, off: np.ndarray, shape_out: Sequence[int], *,
               out: np.ndarray | None = None) -> np.ndarray:
     """Trilinear values of ``block`` at ``lin @ ijk + off`` for every output index ``ijk``.
@@ -130,14 +150,8 @@ def trilinear(block: np.ndarray, lin: np.ndarray, off: np.ndarray, shape_out: Se
     -------
     (I, J, K) float32. Raises ValueError when a stencil would leave the block.
     """
-    flat, st0, st1, lin, off = _prepared(block, lin, off, shape_out)
     out = _output(out, shape_out, np.float32)
-    k = _compile()
-    aligned = _aligned_tables(lin, off, out.shape)
-    if aligned is None:
-        k.interp(flat, st0, st1, lin, off, out)
-    else:
-        k.plane_interp(flat, st0, st1, *aligned[1], out.transpose(aligned[0]))
+    _run(("interp", "plane_interp"), block, lin, off, out)
     return out
 
 
@@ -149,16 +163,8 @@ def trilinear_window_quantize(block: np.ndarray, lin: np.ndarray, off: np.ndarra
     An interpolated value that is not finite (from NaN or inf in the source) is stored as 0 and counted;
     the caller decides what a sample with any is worth (the build skips it).
     """
-    flat, st0, st1, lin, off = _prepared(block, lin, off, shape_out)
     out = _output(out, shape_out, np.uint16)
-    lo, scale = _window_constants(window_hu)
-    k = _compile()
-    aligned = _aligned_tables(lin, off, out.shape)
-    if aligned is None:
-        nonfinite = k.interp_wq(flat, st0, st1, lin, off, lo, scale, out)
-    else:
-        nonfinite = k.plane_interp_wq(flat, st0, st1, *aligned[1], lo, scale, out.transpose(aligned[0]))
-    return out, int(nonfinite)
+    return out, int(_run(("interp_wq", "plane_interp_wq"), block, lin, off, out, *window_constants(window_hu)))
 
 
 def window_quantize(image_hu: np.ndarray, window_hu: tuple[float, float], *, out: np.ndarray | None = None
@@ -166,8 +172,7 @@ def window_quantize(image_hu: np.ndarray, window_hu: tuple[float, float], *, out
     """``quantize(window(image_hu))`` of a float32 HU image in one pass: (uint16 image, count of non-finite values)."""
     image_hu = np.ascontiguousarray(image_hu, dtype=np.float32)
     out = _output(out, image_hu.shape, np.uint16)
-    lo, scale = _window_constants(window_hu)
-    nonfinite = _compile().wq(image_hu, lo, scale, out)
+    nonfinite = _compile().wq(image_hu, *window_constants(window_hu), out)
     return out, int(nonfinite)
 
 

@@ -14,10 +14,11 @@ The steps, each a small function:
    ``"SPL"``) tiling that box exactly; spacing differs per axis and sample.
 3. :func:`resample` -- one trilinear interpolation of the original CT at the
    output voxel centres, air (-1024 HU) outside the scan, by a compiled loop
-   over the cropped source block (:mod:`alcpp_data.samples.trilinear`), for
-   axis-aligned and oblique grids alike: 6-9 ms a 72x128x128 vertebra, against
-   about 20 ms for SimpleITK's ``ResampleImageFilter`` and 70 ms for
-   ``scipy.ndimage.affine_transform`` on oblique grids (bench/README.md).
+   over the cropped source block (:mod:`alcpp_data.samples.trilinear`): plane
+   by plane on axis-aligned grids (3-5 ms a 72x128x128 vertebra), voxel by
+   voxel on oblique ones (about 8 ms, against 18-20 ms for SimpleITK's
+   ``ResampleImageFilter`` and 67 ms for ``scipy.ndimage.affine_transform``;
+   bench/README.md).
    ``method="separable"`` (three 1D passes, axis-aligned grids only) and
    ``method="sitk"`` stay as references; every path gives the same trilinear
    values to float32 rounding. The build stores :func:`render_quantized`, the
@@ -51,6 +52,7 @@ from alcpp_data.geometry import (
     voxel_extent_ras,
     world_to_index,
 )
+from alcpp_data.samples.trilinear import trilinear, trilinear_window_quantize, window_constants, window_quantize
 
 __all__ = [
     "SAMPLE_SHAPE",
@@ -263,8 +265,6 @@ def _resample_general(block: np.ndarray, lin: np.ndarray, off_block: np.ndarray,
     The block holds every interpolation stencil (:func:`source_bounds` pads it, with ``cval`` beyond the
     scan), so the values equal trilinear interpolation of the source extended with ``cval``.
     """
-    from alcpp_data.samples.trilinear import trilinear
-
     return trilinear(block, lin, off_block, shape_out)
 
 
@@ -342,15 +342,14 @@ def window(hu: np.ndarray, lo: float = WINDOW_HU[0], hi: float = WINDOW_HU[1], *
     ``in_place``: overwrite ``hu`` (a float32 array the caller owns) instead of making a new array; the
     same float32 operations either way (a fresh 72x128x128 array costs about as much as the window itself).
     """
-    if not hi > lo:
-        raise ValueError(f"window needs hi > lo, got [{lo}, {hi}]")
+    lo32, scale = window_constants((lo, hi))  # the constants the fused loops use, so both agree bit for bit
     if in_place:
         if hu.dtype != np.float32:
             raise ValueError(f"window in place needs float32, got {hu.dtype}")
-        out = np.subtract(hu, np.float32(lo), out=hu)
+        out = np.subtract(hu, lo32, out=hu)
     else:
-        out = np.subtract(hu, np.float32(lo), dtype=np.float32)  # one new array, then in place
-    out *= np.float32(1.0 / (hi - lo))
+        out = np.subtract(hu, lo32, dtype=np.float32)  # one new array, then in place
+    out *= scale
     return np.clip(out, 0.0, 1.0, out=out)
 
 
@@ -419,11 +418,9 @@ def render_quantized(ct: np.ndarray, affine_ras: np.ndarray, plan: SamplePlan, *
 
     Returns (the (plan.shape) uint16 image, the number of its voxels that are not finite there, stored
     as 0). ``out``: a C-ordered uint16 array of the plan's shape to write into (a row of a shard). With
-    ``window_order="after"`` the window and quantisation are fused into the resampling's last pass
-    (:mod:`alcpp_data.samples.trilinear`): no float32 image is kept.
+    ``window_order="after"`` the window and quantisation are fused into the resampling loop
+    (:mod:`alcpp_data.samples.trilinear`): no float32 image is made.
     """
-    from alcpp_data.samples.trilinear import trilinear_window_quantize, window_quantize
-
     if window_order == "after":
         block, lin, off_block, _ = _source_and_map(ct, affine_ras, plan.affine_ras, plan.shape, AIR_HU, "general")
         return trilinear_window_quantize(block, lin, off_block, plan.shape, window_hu, out=out)
